@@ -1,0 +1,23 @@
+"""Tiny helpers shared by the PEBBLE scripts: environment, seeding, teacher, logging, run-directory I/O.
+
+Algorithm code (SAC, pre-training, reward model, query selection, the loop) lives in the scripts.
+Importing this package sets two environment variables that must be set before torch and
+dm_control are imported (a user's own values win):
+  MUJOCO_GL=disable      no rendering (import of dm_control.suite otherwise looks for a display)
+  MKL_CBWR=AVX512        bitwise-reproducible multi-threaded fp32 MKL kernels on AVX-512 CPUs (same speed)
+"""
+import os
+
+
+def _cpu_has(flag: str) -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and flag in line.split() for line in f)
+    except OSError:
+        return False
+
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+if _cpu_has("avx512f"):
+    os.environ.setdefault("MKL_CBWR", "AVX512")
+os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # needed by deterministic cuBLAS kernels

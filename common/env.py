@@ -1,0 +1,47 @@
+"""dm_control suite tasks behind a minimal step/reset interface (BPref's dmc2gym, without gym)."""
+import numpy as np
+
+
+def suite_tasks() -> dict:
+    """All dm_control suite tasks as {'domain_task': (domain, task)}."""
+    from dm_control import suite
+
+    return {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
+
+
+class DMCEnv:
+    """One dm_control task: float32 observations flattened in the task's dict order, actions in [-1, 1]
+    mapped affinely onto the actuator range, no action repeat, task randomness seeded with `seed`."""
+
+    def __init__(self, name: str, seed: int):
+        from dm_control import suite
+
+        tasks = suite_tasks()
+        if name not in tasks:
+            examples = ", ".join(sorted(tasks)[:6])
+            raise ValueError(f"unknown env {name!r}: expected a dm_control suite task 'domain_task' ({examples}, ...)")
+        domain, task = tasks[name]
+        self.name = name
+        self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        spec = self._env.action_spec()
+        self._low = spec.minimum.astype(np.float64)
+        self._scale = (spec.maximum.astype(np.float64) - self._low) / 2.0
+        self.act_dim = int(spec.shape[0])
+        self.obs_dim = sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values())
+        steps = self._env._step_limit  # time_limit / control_timestep, as dm_control computes it
+        if not np.isfinite(steps):
+            raise ValueError(f"env {name!r} has no time limit; PEBBLE needs fixed-length episodes")
+        self.episode_length = int(round(steps))
+
+    @staticmethod
+    def _flat(observation) -> np.ndarray:
+        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in observation.values()])
+
+    def reset(self) -> np.ndarray:
+        return self._flat(self._env.reset().observation)
+
+    def step(self, action: np.ndarray):
+        """Returns (obs, true reward, done). `done` is the time limit: DMC has no other terminations here."""
+        a = (np.clip(action, -1.0, 1.0).astype(np.float64) + 1.0) * self._scale + self._low
+        ts = self._env.step(a.astype(np.float32))
+        return self._flat(ts.observation), float(ts.reward or 0.0), ts.last()
