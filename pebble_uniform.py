@@ -276,13 +276,9 @@ class SAC:
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)
-        with self.autocast:
-            if deterministic:
-                a = torch.tanh(self.actor(x)[0])
-            else:
-                a = self.actor.sample(x)[0]
-        return a.clamp(-1, 1)[0].float().cpu().numpy()
+        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
+        a = torch.tanh(self.actor(x)[0]) if deterministic else self.actor.sample(x)[0]
+        return a.clamp(-1, 1)[0].cpu().numpy()
 
     @torch.no_grad()
     def target_value(self, reward, next_obs, not_done):
@@ -354,7 +350,7 @@ class ReplayBuffer:
         return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
 
     @torch.inference_mode()
-    def relabel(self, reward_model: "RewardEnsemble", chunk: int = 16384) -> None:
+    def relabel(self, reward_model: "RewardEnsemble", chunk: int = 4096) -> None:
         """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
         for s in range(0, self.size, chunk):
             e = min(s + chunk, self.size)

@@ -1,0 +1,99 @@
+"""Flags, presets, bad input (one-line error before training, nothing written), run-directory safety."""
+import pytest
+import tyro
+
+import pebble_uniform as pu
+from conftest import ROOT, SMALL_FLAGS, run_script
+
+ISSUE_FLAGS = """--env --seed --num-seed-steps --num-unsup-steps --num-train-steps --num-interact --max-feedback
+--reward-batch --reward-update --reward-lr --segment --large-batch --ensemble-size --activation --teacher-beta
+--teacher-gamma --teacher-eps-mistake --teacher-eps-skip --teacher-eps-equal --actor-lr --critic-lr --alpha-lr
+--batch-size --hidden-dim --hidden-depth --init-temperature --critic-tau --critic-target-update-frequency
+--discount --top-k --reset-update --eval-frequency --num-eval-episodes --replay-buffer-capacity""".split()
+
+
+def parse(*argv):
+    return pu.resolve(tyro.cli(pu.Args, args=list(argv)))
+
+
+def test_every_bpref_flag_parses():
+    values = {"--env": "cheetah_run", "--activation": "sig"}
+    argv = [x for f in ISSUE_FLAGS for x in (f, values.get(f, "3"))]
+    args = parse(*argv, "--no-cuda", "--torch-deterministic", "--output-dir", "elsewhere", "--no-bpref-quirks")
+    assert args.env == "cheetah_run" and args.segment == 3 and args.critic_tau == 3 and not args.cuda
+    assert args.output_dir == "elsewhere" and not args.bpref_quirks
+
+
+@pytest.mark.parametrize("env,lr,steps,interact", [("walker_walk", 5e-4, 500_000, 20_000),
+                                                   ("quadruped_walk", 1e-4, 1_000_000, 30_000)])
+def test_presets_follow_the_dissertation_commands(env, lr, steps, interact):
+    a = parse("--env", env)
+    assert (a.actor_lr, a.critic_lr, a.num_train_steps, a.num_interact) == (lr, lr, steps, interact)
+    assert (a.max_feedback, a.reward_batch, a.reward_update, a.num_unsup_steps) == (1000, 100, 50, 9000)
+    assert a.replay_buffer_capacity == steps and a.num_seed_steps == 1000 and a.segment == 50
+
+
+def test_given_flags_win_over_presets_and_budget_sets_ten_sessions():
+    a = parse("--env", "quadruped_walk", "--max-feedback", "500", "--actor-lr", "3e-4")
+    assert a.max_feedback == 500 and a.reward_batch == 50 and a.actor_lr == 3e-4 and a.critic_lr == 1e-4
+    assert parse("--max-feedback", "500", "--reward-batch", "30").reward_batch == 30
+
+
+def test_other_envs_take_bpref_yaml_defaults():
+    a = parse("--env", "cheetah_run")
+    assert (a.num_unsup_steps, a.num_interact, a.max_feedback, a.reward_update, a.num_train_steps) == \
+        (5000, 5000, 1400, 200, 1_000_000)
+    assert a.reward_batch == 140
+
+
+BAD = [
+    (["--env", "walker_run_fast"], "unknown env"),
+    (["--num-train-steps", "0"], "--num-train-steps must be positive"),
+    (["--max-feedback", "-5"], "--max-feedback must be positive"),
+    (["--num-interact", "0"], "--num-interact must be positive"),
+    (["--num-seed-steps", "-1"], "--num-seed-steps must be >= 0"),
+    (["--segment", "1000"], "--segment 1000 is longer than an episode"),
+    (["--max-feedback", "100", "--reward-batch", "200"], "--reward-batch 200 is above --max-feedback 100"),
+    (["--max-feedback", "5"], "--reward-batch must be positive"),
+    (["--num-seed-steps", "100", "--num-unsup-steps", "100"], "leaves no complete episode"),
+    (["--num-unsup-steps", "600000"], "must come before --num-train-steps"),
+    (["--teacher-eps-mistake", "1.5"], "--teacher-eps-mistake must be in [0, 1]"),
+    (["--reward-lr", "0"], "--reward-lr must be positive"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD, ids=[m for _, m in BAD])
+def test_bad_input_fails_with_one_line_before_writing_anything(argv, message, tmp_path, capsys):
+    out = tmp_path / "runs"
+    with pytest.raises(SystemExit) as exc:
+        pu.main(tyro.cli(pu.Args, args=[*argv, "--output-dir", str(out)]))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pebble_uniform.py: error:") and message in err[0], err
+    assert not out.exists()
+
+
+def test_unwritable_output_dirs(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    for target, message in ((blocker / "runs", "is not a directory"), ("/proc/cleanpebble-test", "cannot create")):
+        with pytest.raises(SystemExit) as exc:
+            pu.main(tyro.cli(pu.Args, args=[*SMALL_FLAGS, "--output-dir", str(target)]))
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and message in err[0], err
+    assert blocker.read_text() == "not a directory"
+
+
+def test_cli_exit_code_and_existing_runs_are_never_overwritten(tmp_path):
+    run_dir = tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed1"
+    run_dir.mkdir(parents=True)
+    (run_dir / "DONE").write_text("{}")
+    (run_dir / "eval.csv").write_text("precious")
+    proc = run_script("pebble_uniform.py", *SMALL_FLAGS, "--output-dir", str(tmp_path), check=False)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].endswith("holds a finished run; pass --overwrite to replace it")
+    assert (run_dir / "eval.csv").read_text() == "precious"
+
+
+def test_readme_documents_the_small_flag_set_the_tests_use():
+    assert " ".join(SMALL_FLAGS) in " ".join((ROOT / "README.md").read_text().split())

@@ -1,0 +1,37 @@
+import numpy as np
+import pytest
+
+from common.env import DMCEnv
+
+
+@pytest.mark.parametrize("name,obs_dim,act_dim", [("walker_walk", 24, 6), ("quadruped_walk", 78, 12)])
+def test_dimensions_and_episode_length(name, obs_dim, act_dim):
+    env = DMCEnv(name, seed=0)
+    assert (env.obs_dim, env.act_dim, env.episode_length) == (obs_dim, act_dim, 1000)
+    obs = env.reset()
+    assert obs.dtype == np.float32 and obs.shape == (obs_dim,)
+
+
+def test_observation_is_flattened_in_dict_order():
+    env = DMCEnv("walker_walk", seed=3)
+    ts = env._env.reset()
+    manual = np.concatenate([np.asarray(ts.observation[k], np.float32).ravel() for k in ("orientations", "height", "velocity")])
+    assert np.array_equal(DMCEnv._flat(ts.observation), manual)
+
+
+def test_actions_map_onto_the_actuator_range():
+    env = DMCEnv("quadruped_walk", seed=0)
+    env.reset()
+    spec = env._env.action_spec()
+    for a, want in ((-1.0, spec.minimum), (1.0, spec.maximum), (0.0, (spec.minimum + spec.maximum) / 2)):
+        env.step(np.full(env.act_dim, a, np.float32))
+        np.testing.assert_allclose(env._env.physics.data.ctrl, want, atol=1e-6)
+    assert not np.allclose(spec.minimum, -1)  # quadruped's mapping is not the identity
+
+
+def test_seeded_task_randomness_and_episode_end():
+    a, b, c = DMCEnv("walker_walk", 1), DMCEnv("walker_walk", 1), DMCEnv("walker_walk", 2)
+    oa, ob, oc = a.reset(), b.reset(), c.reset()
+    assert np.array_equal(oa, ob) and not np.array_equal(oa, oc)
+    dones = [a.step(np.zeros(6, np.float32))[2] for _ in range(1000)]
+    assert dones[-1] and not any(dones[:-1])

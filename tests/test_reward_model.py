@@ -1,0 +1,100 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import pebble_uniform as pu
+from common.teacher import EQUAL, Teacher
+
+CPU = torch.device("cpu")
+
+
+def test_preference_loss_matches_hand_computation():
+    logits = torch.tensor([[1.0, 3.0], [2.0, 0.5], [0.2, 0.2], [1.0, -1.0]])
+    labels = torch.tensor([1, 0, 1, EQUAL])
+
+    def p2(r1, r2):  # Bradley-Terry P(segment 2 preferred)
+        return math.exp(r2) / (math.exp(r1) + math.exp(r2))
+
+    expected = [-math.log(p2(1, 3)), -math.log(1 - p2(2, 0.5)), -math.log(p2(0.2, 0.2)),
+                -0.5 * math.log(p2(1, -1)) - 0.5 * math.log(1 - p2(1, -1))]
+    assert pu.preference_loss(logits, labels).item() == pytest.approx(np.mean(expected), rel=1e-6)
+
+
+def test_pebble_ensemble_architecture():
+    args = pu.resolve(pu.Args())
+    model = pu.RewardEnsemble(30, args, CPU)
+    assert len(model.members) == 3
+    for m in model.members:
+        linears = [x for x in m if isinstance(x, torch.nn.Linear)]
+        assert [(l.in_features, l.out_features) for l in linears] == [(30, 256), (256, 256), (256, 256), (256, 1)]
+        assert sum(isinstance(x, torch.nn.LeakyReLU) for x in m) == 3 and isinstance(m[-1], torch.nn.Tanh)
+
+
+def test_diverse_ensemble_has_three_architectures_with_nonlinearities():
+    model = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse")), CPU)
+    wn, drop, deep = model.members
+    assert sum(isinstance(x, torch.nn.PReLU) for x in wn) == 3
+    assert all(torch.nn.utils.parametrize.is_parametrized(x) for x in wn if isinstance(x, torch.nn.Linear)
+               and x.out_features == 256)
+    assert sum(isinstance(x, torch.nn.Dropout) for x in drop) == 3 and sum(isinstance(x, torch.nn.LeakyReLU) for x in drop) == 3
+    assert sum(isinstance(x, torch.nn.Linear) for x in deep) == 10 and sum(isinstance(x, torch.nn.LeakyReLU) for x in deep) == 9
+    # prediction is deterministic (dropout off) and is the member mean
+    x = torch.randn(7, 30)
+    r = model.predict(x)
+    assert torch.equal(r, model.predict(x))
+    with torch.no_grad():
+        model.eval()
+        assert torch.allclose(r, torch.stack([m(x).squeeze(-1) for m in model.members]).mean(0))
+
+
+def test_segment_returns_sum_member_rewards_over_the_segment():
+    model = pu.RewardEnsemble(4, pu.resolve(pu.Args()), CPU)
+    sa = np.random.default_rng(0).normal(size=(5, 6, 4)).astype(np.float32)
+    got = model.segment_returns(sa)
+    with torch.no_grad():
+        want = torch.stack([m(torch.from_numpy(sa)).squeeze(-1).sum(-1) for m in model.members]).numpy()
+    assert got.shape == (3, 5)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def synthetic_pairs(n, rng, w, segment=10):
+    sa1 = rng.normal(size=(n, segment, len(w))).astype(np.float32)
+    sa2 = rng.normal(size=(n, segment, len(w))).astype(np.float32)
+    return sa1, sa2, sa1 @ w, sa2 @ w
+
+
+@pytest.mark.parametrize("ensemble", ["pebble", "diverse"])
+def test_reward_model_learns_a_synthetic_preference_task(ensemble):
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=8) * 0.1  # true reward linear in (s, a)
+    args = pu.resolve(pu.Args(reward_update=50, ensemble=ensemble, max_feedback=200, segment=10))
+    model = pu.RewardEnsemble(8, args, CPU)
+    prefs = pu.PreferenceBuffer(200, 10, 8, CPU)
+    sa1, sa2, r1, r2 = synthetic_pairs(200, rng, w)
+    kept, labels = Teacher().label(r1, r2, rng)
+    prefs.add(sa1[kept], sa2[kept], labels)
+    train_acc, epochs = pu.train_reward(model, prefs, args, rng)
+    assert 1 <= epochs <= 50 and (train_acc > 0.97 or epochs == 50)
+    t1, t2, q1, q2 = synthetic_pairs(1000, rng, w)
+    pred = model.segment_returns(t2).mean(0) > model.segment_returns(t1).mean(0)
+    accuracy = (pred == (q2.sum(1) > q1.sum(1))).mean()
+    assert accuracy > 0.8, accuracy  # held-out pairs; chance is 0.5
+
+
+def test_train_epoch_takes_ceil_n_over_128_adam_steps_and_stops_early():
+    args = pu.resolve(pu.Args(reward_update=3, max_feedback=300, segment=5))
+    model = pu.RewardEnsemble(4, args, CPU)
+    prefs = pu.PreferenceBuffer(300, 5, 4, CPU)
+    rng = np.random.default_rng(0)
+    prefs.add(rng.normal(size=(300, 5, 4)), rng.normal(size=(300, 5, 4)), rng.integers(0, 2, 300))
+    pu.train_reward_epoch(model, prefs, rng)
+    steps = {model.opt.state[p]["step"].item() for p in model.parameters()}
+    assert steps == {3.0}  # ceil(300 / 128) minibatches, one Adam step each
+    acc, epochs = pu.train_reward(model, prefs, args, rng)  # random labels: never 97%, runs all epochs
+    assert epochs == 3 and acc < 0.97
+    empty = pu.PreferenceBuffer(10, 5, 4, CPU)
+    acc, epochs = pu.train_reward(model, empty, args, rng)
+    assert epochs == 0 and math.isnan(acc)

@@ -1,0 +1,45 @@
+"""Every variant script is pebble_uniform.py except for its docstring and its marked variant regions."""
+import ast
+import difflib
+
+import pytest
+
+from conftest import ROOT
+
+REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION")
+SCRIPTS = sorted(p.name for p in ROOT.glob("pebble_*.py"))
+VARIANTS = [s for s in SCRIPTS if s != "pebble_uniform.py"]
+
+
+def shared_lines(name: str) -> list:
+    """The script's lines without its module docstring and without the inside of each variant region."""
+    src = (ROOT / name).read_text()
+    lines = src.splitlines()
+    doc = ast.parse(src).body[0]
+    assert isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant), f"{name}: no module docstring"
+    lines = lines[doc.end_lineno:]
+    for region in REGIONS:
+        begin = [i for i, line in enumerate(lines) if f"{region}: begin" in line]
+        end = [i for i, line in enumerate(lines) if f"{region}: end" in line]
+        assert len(begin) == 1 and len(end) == 1 and begin[0] < end[0], f"{name}: banners of {region!r}"
+        lines = lines[:begin[0] + 1] + lines[end[0]:]
+    return lines
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_banners_are_well_formed(script):
+    lines = shared_lines(script)
+    assert sum("VARIANT" in line and ": begin" in line for line in lines) == len(REGIONS)
+
+
+def test_shared_lines_strip_only_the_regions():
+    kept = shared_lines("pebble_uniform.py")
+    assert not any("def select_queries" in line for line in kept)
+    assert any("def sample_uniform" in line for line in kept) and any("class SAC:" in line for line in kept)
+
+
+@pytest.mark.parametrize("script", VARIANTS)
+def test_shared_parts_are_identical_to_the_baseline(script):
+    base, other = shared_lines("pebble_uniform.py"), shared_lines(script)
+    diff = list(difflib.unified_diff(base, other, "pebble_uniform.py", script, lineterm="", n=1))
+    assert not diff, "shared parts drifted from pebble_uniform.py:\n" + "\n".join(diff[:60])
