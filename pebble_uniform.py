@@ -189,6 +189,7 @@ def validate(args: Args, episode_length: int) -> None:
         raise ValueError(f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)")
     if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
         raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+    validate_selection(args)  # the variant's own flags (its query-selection region)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -561,6 +562,10 @@ def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
 
 
 # ==================================== VARIANT: QUERY SELECTION: begin ====================================
+def validate_selection(args: Args) -> None:
+    """Uniform sampling has no options of its own to check."""
+
+
 def select_queries(pool: QueryPool, model: RewardEnsemble, n: int, args: Args, rng) -> Queries:
     """Uniform sampling (BPref feed_type 0): exactly n pairs drawn uniformly."""
     return sample_uniform(pool, n, args, rng)

@@ -1,0 +1,996 @@
+"""PEBBLE with Diverse Minmax KMeans query sampling (dissertation sections 3.5.2, 3.9, 4.3).
+
+    python pebble_minmax_kmeans.py --env quadruped_walk --max-feedback 500 --seed 3
+
+Every feedback session after the first (always uniform, as in PEBBLE) draws large_batch * reward_batch
+candidate pairs uniformly, clusters them and picks reward_batch of them:
+  1. features: each candidate *pair* is one point, both segments flattened (2 * segment * (obs + act)
+     numbers: 3000 for walker, 9000 for quadruped). The dissertation's feature count (4500 for quadruped)
+     is one segment; clustering the pair keeps the pairs intact, so the teacher sees what was chosen;
+  2. z-score per feature (a constant feature gets std 1, i.e. it stays 0), then PCA (eigendecomposition
+     of the n x n Gram matrix when there are fewer points than features, else of the covariance) keeping
+     the fewest components that explain --pca-variance (0.95) of the variance, or --pca-components;
+  3. --attempts (5) runs of k-means with --n-clusters (2) clusters and --distance (euclidean) assignment.
+     Initialisers: random (distinct random points), kmeans++ (next centre with probability proportional to
+     the squared distance to the nearest chosen one), minmax (the first centre random, then alternately the
+     remaining point of largest and of smallest norm; in z-scored PCA space the norm is the distance from
+     the mean). --init-per-attempt random draws the initialiser of every attempt at random. Centres move to
+     the mean of their points until they shift by at most --tol (1e-5, Frobenius norm of the change) or
+     after --max-iter (1000) updates; an empty cluster keeps its centre; --max-iter 0 assigns once;
+  4. the attempt with the best --score: silhouette (same distance), Davies-Bouldin or Calinski-Harabasz
+     (Euclidean, as defined), or combined (default): each of the three min-max normalised over the attempts
+     (Davies-Bouldin inverted, since lower is better) and summed, so each counts equally whatever its scale;
+     an undefined score (fewer than two clusters) is the worst; ties go to the earliest attempt;
+  5. reward_batch split equally over the non-empty clusters, the remainder to the largest ones, and a
+     cluster too small for its share gives the rest to the others, so exactly reward_batch distinct pairs
+     are chosen every session. Within a cluster --select: minmax (default: the first pick random, then
+     always the point farthest from all picks so far, i.e. farthest-point sampling; the dissertation's
+     'furthest from the previous choice' read literally can bounce between two outliers), distance (closest
+     to the centre) or random.
+Candidates with NaN or inf stop the run with a clear error. The default reward model is the dissertation's
+diverse ensemble (--ensemble diverse).
+"""
+import collections
+import dataclasses
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple, Optional
+
+import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from tqdm import tqdm
+
+from common.env import DMCEnv
+from common.logger import RunLogger
+from common.rundir import DONE, check_run_dir, create_run_dir, run_dir_for, save_torch, write_json
+from common.seeding import seed_everything
+from common.teacher import EQUAL, Teacher
+
+
+@dataclass
+class Args:
+    env: str = "walker_walk"
+    """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
+    seed: int = 1
+    """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
+    num_seed_steps: int = 1000
+    """steps of uniformly random actions at the start"""
+    num_unsup_steps: Optional[int] = None
+    """steps of state-entropy pre-training after the seed steps (preset; else 5000)"""
+    num_train_steps: Optional[int] = None
+    """total environment steps (preset; else 1000000)"""
+    num_interact: Optional[int] = None
+    """environment steps between feedback sessions after the first (preset; else 5000)"""
+    max_feedback: Optional[int] = None
+    """query budget: total number of queries asked, skipped ones included (preset; else 1400)"""
+    reward_batch: Optional[int] = None
+    """queries per feedback session (default: max_feedback // 10, i.e. ten sessions)"""
+    reward_update: Optional[int] = None
+    """maximum reward-training epochs per session, early stop at 97% training accuracy (preset; else 200)"""
+    reward_lr: float = 3e-4
+    """Adam learning rate of the reward ensemble"""
+    segment: int = 50
+    """steps per query segment"""
+    large_batch: int = 10
+    """candidate pool multiplier: selectors that rank candidates draw large_batch * reward_batch pairs"""
+    ensemble_size: int = 3
+    """members of the reward ensemble"""
+    activation: Literal["tanh", "sig", "relu"] = "tanh"
+    """output activation of every reward-ensemble member"""
+    teacher_beta: float = -1.0
+    """teacher rationality (Bradley-Terry temperature); <= 0 gives a perfectly rational teacher"""
+    teacher_gamma: float = 1.0
+    """myopic teacher discount (1: not myopic)"""
+    teacher_eps_mistake: float = 0.0
+    """probability that the teacher flips a label"""
+    teacher_eps_skip: float = 0.0
+    """skip-threshold factor of the mean segment return (0: never skip)"""
+    teacher_eps_equal: float = 0.0
+    """equal-threshold factor of the mean segment return (0: never 'equal')"""
+    actor_lr: Optional[float] = None
+    """actor Adam learning rate (preset; else 1e-4)"""
+    critic_lr: Optional[float] = None
+    """critic Adam learning rate (preset; else 1e-4)"""
+    alpha_lr: float = 1e-4
+    """temperature Adam learning rate"""
+    batch_size: int = 1024
+    """SAC minibatch size"""
+    hidden_dim: int = 1024
+    """hidden units of the actor and critic MLPs"""
+    hidden_depth: int = 2
+    """hidden layers of the actor and critic MLPs"""
+    init_temperature: float = 0.1
+    """initial SAC temperature alpha"""
+    critic_tau: float = 0.005
+    """soft target-update rate"""
+    critic_target_update_frequency: int = 2
+    """environment steps between target-critic updates"""
+    discount: float = 0.99
+    """discount factor"""
+    top_k: int = 5
+    """k of the k-nearest-neighbour state-entropy reward"""
+    reset_update: int = 100
+    """SAC updates right after the critic reset at the first feedback session"""
+    eval_frequency: int = 10000
+    """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
+    num_eval_episodes: int = 10
+    """episodes per evaluation, deterministic policy, on a separate env"""
+    replay_buffer_capacity: Optional[int] = None
+    """replay buffer size (default: num_train_steps, so it never wraps)"""
+    bpref_quirks: bool = True
+    """reproduce BPref's behaviour-changing quirks (README); --no-bpref-quirks for the corrected behaviour"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
+    cuda: bool = True
+    """use the GPU when one is available"""
+    torch_deterministic: bool = True
+    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
+    num_threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
+    output_dir: str = "runs"
+    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
+    tag: str = ""
+    """optional suffix of the variant directory, to keep runs with other flags apart"""
+    overwrite: bool = False
+    """replace an existing run directory"""
+    # ============================== VARIANT ARGS: begin ==============================
+    ensemble: Literal["pebble", "diverse"] = "diverse"
+    """reward ensemble: pebble (identical members) or diverse (the dissertation's three architectures)"""
+    n_clusters: int = 2
+    """k of k-means"""
+    init: Literal["random", "kmeans++", "minmax"] = "minmax"
+    """k-means initialiser"""
+    init_per_attempt: Literal["fixed", "random"] = "fixed"
+    """fixed: --init for every attempt; random: an initialiser drawn at random for each attempt"""
+    select: Literal["random", "distance", "minmax"] = "minmax"
+    """how each cluster's share is picked: random, closest to the centre, or farthest-point (minmax)"""
+    distance: Literal["euclidean", "manhattan", "cosine"] = "euclidean"
+    """distance for assignment, initialisation, selection and the silhouette"""
+    pca_variance: float = 0.95
+    """keep the fewest principal components explaining this fraction of the variance"""
+    pca_components: Optional[int] = None
+    """keep exactly this many components instead (fixed-count PCA)"""
+    attempts: int = 5
+    """k-means restarts; the best by --score is kept"""
+    score: Literal["silhouette", "davies-bouldin", "calinski-harabasz", "combined"] = "combined"
+    """how restarts are compared"""
+    max_iter: int = 1000
+    """maximum centre updates per k-means run (0: assign once to the initial centres)"""
+    tol: float = 1e-5
+    """stop when the centres move by at most this much (Frobenius norm)"""
+    # ============================== VARIANT ARGS: end ================================
+
+
+# Values the dissertation's section 4.1 commands give (BPref's scripts); other envs use BPref's yaml defaults.
+PRESETS = {
+    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_interact=20_000,
+                        max_feedback=1000, reward_update=50, num_unsup_steps=9000),
+    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=30_000,
+                           max_feedback=1000, reward_update=50, num_unsup_steps=9000),
+}
+YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
+                     max_feedback=1400, reward_update=200, num_unsup_steps=5000)
+VARIANT = Path(__file__).stem
+
+
+def resolve(args: Args) -> Args:
+    """Fills every flag the user did not give: env preset, then BPref's defaults, then derived values."""
+    preset = PRESETS.get(args.env, YAML_DEFAULTS)
+    filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
+    args = dataclasses.replace(args, **filled)
+    if args.reward_batch is None:
+        args = dataclasses.replace(args, reward_batch=args.max_feedback // 10)
+    if args.replay_buffer_capacity is None:
+        args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
+    return args
+
+
+def validate(args: Args, episode_length: int) -> None:
+    """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
+    for name in ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch",
+                 "ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency",
+                 "num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    for name in ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.reward_batch <= 0:
+        raise ValueError(f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)")
+    if args.reward_batch > args.max_feedback:
+        raise ValueError(f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback}")
+    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
+        raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
+    if not 0 < args.teacher_gamma <= 1:
+        raise ValueError(f"--teacher-gamma must be in (0, 1], got {args.teacher_gamma}")
+    for name in ("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    first = args.num_seed_steps + args.num_unsup_steps
+    if first >= args.num_train_steps:
+        raise ValueError(f"the first feedback session (step num_seed_steps + num_unsup_steps = {first}) must come "
+                         f"before --num-train-steps {args.num_train_steps}")
+    if first < episode_length:
+        raise ValueError(f"num_seed_steps + num_unsup_steps = {first} leaves no complete episode "
+                         f"({episode_length} steps) to draw the first queries from")
+    longest = episode_length - 1 if args.bpref_quirks else episode_length
+    if args.segment > longest:
+        raise ValueError(f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)")
+    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
+        raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+    validate_selection(args)  # the variant's own flags (its query-selection region)
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC networks
+# ----------------------------------------------------------------------------------------------
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
+    layers, d = [], in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def orthogonal_init(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):
+        nn.init.orthogonal_(m.weight)
+        nn.init.zeros_(m.bias)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian; log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, depth, 2 * act_dim)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs):
+        mu, raw = self.net(obs).float().chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
+        return mu, log_std
+
+    def sample(self, obs):
+        """Reparameterised action and its log-probability (exact tanh Jacobian), shape (B, 1)."""
+        mu, log_std = self(obs)
+        eps = torch.randn_like(mu)
+        u = mu + log_std.exp() * eps
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1, keepdim=True)
+        return torch.tanh(u), log_prob
+
+
+class DoubleQ(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.q2 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs, act):
+        x = torch.cat([obs, act], dim=-1)
+        return self.q1(x).float(), self.q2(x).float()
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC
+# ----------------------------------------------------------------------------------------------
+class SAC:
+    def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
+        self.args, self.device = args, device
+        self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
+        self.actor = Actor(*self.dims).to(device)
+        self.reset_critic()
+        self.log_alpha = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
+        self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+    def reset_critic(self) -> None:
+        """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
+        self.critic = DoubleQ(*self.dims).to(self.device)
+        self.critic_target = DoubleQ(*self.dims).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
+        a = torch.tanh(self.actor(x)[0]) if deterministic else self.actor.sample(x)[0]
+        return a.clamp(-1, 1)[0].cpu().numpy()
+
+    @torch.no_grad()
+    def target_value(self, reward, next_obs, not_done):
+        """y = r + discount * not_done * (min(Q1', Q2')(s', a') - alpha * log pi(a'|s')), a' ~ pi(.|s')."""
+        with self.autocast:
+            next_act, next_logp = self.actor.sample(next_obs)
+            tq1, tq2 = self.critic_target(next_obs, next_act)
+        v = torch.min(tq1, tq2) - self.log_alpha.exp() * next_logp
+        return reward + self.args.discount * not_done * v
+
+    def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
+        """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
+        target = self.target_value(reward, next_obs, not_done)
+        with self.autocast:
+            q1, q2 = self.critic(obs, act)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
+        with self.autocast:
+            new_act, logp = self.actor.sample(obs)
+            pq1, pq2 = self.critic(obs, new_act)
+        alpha = self.log_alpha.exp().detach()
+        actor_loss = (alpha * logp - torch.min(pq1, pq2)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        self.critic.requires_grad_(True)
+
+        alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        if update_target:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
+                                     self.args.critic_tau)
+        return dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
+                    alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
+
+
+class ReplayBuffer:
+    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring)."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.capacity, self.device, self.idx, self.size = capacity, device, 0, 0
+        self.obs = torch.zeros((capacity, obs_dim), device=device)
+        self.next_obs = torch.zeros((capacity, obs_dim), device=device)
+        self.act = torch.zeros((capacity, act_dim), device=device)
+        self.reward = torch.zeros((capacity, 1), device=device)
+        self.not_done = torch.ones((capacity, 1), device=device)  # DMC: time limits only, always bootstrapped
+
+    def add(self, obs, act, reward: float, next_obs, not_done: float) -> None:
+        i = self.idx
+        self.obs[i] = torch.as_tensor(obs)
+        self.act[i] = torch.as_tensor(act)
+        self.reward[i] = reward
+        self.next_obs[i] = torch.as_tensor(next_obs)
+        self.not_done[i] = not_done
+        self.idx = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int, rng: np.random.Generator):
+        """Uniform with replacement over every stored transition."""
+        i = torch.from_numpy(rng.integers(0, self.size, size=batch)).to(self.device)
+        return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
+
+    @torch.inference_mode()
+    def relabel(self, reward_model: "RewardEnsemble", chunk: int = 4096) -> None:
+        """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
+        for s in range(0, self.size, chunk):
+            e = min(s + chunk, self.size)
+            self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Unsupervised pre-training: k-NN state-entropy reward
+# ----------------------------------------------------------------------------------------------
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768) -> torch.Tensor:
+    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
+    best = None
+    for s in range(0, len(ref), chunk):
+        d = torch.cdist(x, ref[s:s + chunk])
+        d = d if best is None else torch.cat([best, d], dim=1)
+        best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
+    return best[:, k]
+
+
+class RunningStd:
+    """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
+    (mean + delta + B/n instead of mean + delta * B/n, spec 3.1) and the batch variance is unbiased."""
+
+    def __init__(self, device: torch.device, bpref_quirks: bool):
+        self.quirks = bpref_quirks
+        self.mean = torch.zeros((), device=device)
+        self.var = torch.ones((), device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        b = x.numel()
+        b_mean, b_var = x.mean(), x.var(unbiased=self.quirks)
+        delta, n = b_mean - self.mean, self.count + b
+        self.mean = self.mean + delta + b / n if self.quirks else self.mean + delta * b / n
+        self.var = (self.var * self.count + b_var * b + delta.pow(2) * self.count * b / n) / n
+        self.count = n
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.var.sqrt()
+
+
+def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
+    """One SAC update on the intrinsic reward r = d_k(s) / running std, d_k over every stored state."""
+    obs, act, reward, next_obs, not_done = buffer.sample(args.batch_size, rng)
+    with torch.no_grad():
+        dist = knn_distance(obs, buffer.obs[:buffer.size], args.top_k).unsqueeze(-1)
+        stats.update(dist)
+        intrinsic = dist / stats.std
+    metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)
+    metrics.update(batch_reward=reward.mean(), critic_entropy=dist.mean(), critic_entropy_max=dist.max(),
+                   critic_entropy_min=dist.min(), critic_norm_entropy=intrinsic.mean(),
+                   critic_norm_entropy_max=intrinsic.max(), critic_norm_entropy_min=intrinsic.min())
+    return metrics
+
+
+# ----------------------------------------------------------------------------------------------
+# Reward model: ensemble of MLPs on (s, a), Bradley-Terry preference predictor over segment returns
+# ----------------------------------------------------------------------------------------------
+REWARD_HIDDEN, REWARD_DEPTH = 256, 3
+# Member architectures, cycled over the ensemble. The dissertation's listing (fig. 17) leaves its second and third
+# nets without a nonlinearity, which makes them linear models; here the activation stands between their layers.
+ENSEMBLES = {"pebble": ("leaky_relu",), "diverse": ("weight_norm_prelu", "dropout", "deep")}
+
+
+def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
+    layers, d = [], in_dim
+    for _ in range(REWARD_DEPTH * (3 if arch == "deep" else 1)):
+        if arch == "weight_norm_prelu":
+            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), nn.PReLU()]
+        else:
+            layers += [nn.Linear(d, REWARD_HIDDEN), nn.LeakyReLU()]
+            if arch == "dropout":
+                layers.append(nn.Dropout(0.2))
+        d = REWARD_HIDDEN
+    out = {"tanh": nn.Tanh, "sig": nn.Sigmoid, "relu": nn.ReLU}[activation]()
+    return nn.Sequential(*layers, nn.Linear(d, 1), out)
+
+
+class RewardEnsemble(nn.Module):
+    def __init__(self, in_dim: int, args: Args, device: torch.device):
+        super().__init__()
+        archs = ENSEMBLES[args.ensemble]
+        self.members = nn.ModuleList(reward_member(in_dim, archs[i % len(archs)], args.activation)
+                                     for i in range(args.ensemble_size)).to(device)
+        self.device = device
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+        self.opt = torch.optim.Adam(self.parameters(), lr=args.reward_lr)
+
+    def member_rewards(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-member reward of each (s, a) row: shape (E, *x.shape[:-1])."""
+        with self.autocast:
+            return torch.stack([m(x).squeeze(-1).float() for m in self.members])
+
+    @torch.inference_mode()
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """r_hat(s, a): the mean of the members, in eval mode (no dropout)."""
+        self.eval()
+        return self.member_rewards(x).mean(0)
+
+    @torch.inference_mode()
+    def segment_returns(self, sa: np.ndarray) -> np.ndarray:
+        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n)."""
+        self.eval()
+        return self.member_rewards(torch.as_tensor(sa, device=self.device)).sum(-1).cpu().numpy()
+
+
+def preference_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Bradley-Terry cross-entropy of logits [R_hat(seg1), R_hat(seg2)] (B, 2); label 1 = seg2 preferred,
+    EQUAL = soft target [0.5, 0.5]. Mean over the batch."""
+    p2 = torch.where(labels == EQUAL, 0.5, labels.float())
+    target = torch.stack([1 - p2, p2], dim=-1)
+    return -(target * F.log_softmax(logits, dim=-1)).sum(-1).mean()
+
+
+class PreferenceBuffer:
+    """Labelled pairs (capacity = the query budget, which bounds the number of labels)."""
+
+    def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device):
+        self.seg1 = torch.zeros((capacity, segment, in_dim), device=device)
+        self.seg2 = torch.zeros((capacity, segment, in_dim), device=device)
+        self.label = torch.zeros(capacity, dtype=torch.long, device=device)
+        self.size = 0
+
+    def add(self, sa1: np.ndarray, sa2: np.ndarray, labels: np.ndarray) -> None:
+        s, e = self.size, self.size + len(labels)
+        self.seg1[s:e], self.seg2[s:e] = torch.as_tensor(sa1), torch.as_tensor(sa2)
+        self.label[s:e] = torch.as_tensor(labels)
+        self.size = e
+
+
+def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batch: int = 128) -> float:
+    """One epoch over every stored pair: per-member permutations, member losses summed, one Adam step per
+    minibatch. Returns the mean over members of the training accuracy ('equal' counted as label 0)."""
+    model.train()
+    n = prefs.size
+    perms = [torch.from_numpy(rng.permutation(n)).to(model.device) for _ in model.members]
+    correct = torch.zeros(len(model.members), device=model.device)
+    for s in range(0, n, batch):
+        model.opt.zero_grad(set_to_none=True)
+        loss = 0.0
+        for e, member in enumerate(model.members):
+            idx = perms[e][s:s + batch]
+            x = torch.cat([prefs.seg1[idx], prefs.seg2[idx]])
+            with model.autocast:
+                r = member(x).float().sum(dim=(1, 2))
+            logits = torch.stack(r.chunk(2), dim=-1)
+            labels = prefs.label[idx]
+            loss = loss + preference_loss(logits, labels)
+            correct[e] += (logits.argmax(-1) == labels.clamp(min=0)).sum()
+        loss.backward()
+        model.opt.step()
+    return (correct / n).mean().item()
+
+
+def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
+    """Up to reward_update epochs, stopping once the training accuracy exceeds 97%; returns (accuracy, epochs)."""
+    acc, epochs = float("nan"), 0
+    while prefs.size > 0 and epochs < args.reward_update:
+        acc, epochs = train_reward_epoch(model, prefs, rng), epochs + 1
+        if acc > 0.97:
+            break
+    return acc, epochs
+
+
+class QueryPool:
+    """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,)."""
+
+    def __init__(self, max_episodes: int, episode_length: int, obs_dim: int, act_dim: int):
+        self.slots = max_episodes + 1  # one more slot for the episode in progress
+        self.inputs = np.zeros((self.slots, episode_length, obs_dim + act_dim), dtype=np.float32)
+        self.rewards = np.zeros((self.slots, episode_length), dtype=np.float32)
+        self.obs_dim, self.slot, self.t, self.complete = obs_dim, 0, 0, 0
+
+    def add(self, obs, act, reward: float, done: bool) -> None:
+        self.inputs[self.slot, self.t, :self.obs_dim] = obs
+        self.inputs[self.slot, self.t, self.obs_dim:] = act
+        self.rewards[self.slot, self.t] = reward
+        self.t += 1
+        if done:
+            if self.t != self.inputs.shape[1]:
+                raise RuntimeError(f"episode ended after {self.t} steps; the query pool needs fixed-length episodes")
+            self.complete = min(self.complete + 1, self.slots - 1)
+            self.slot, self.t = (self.slot + 1) % self.slots, 0
+
+    def episodes(self) -> np.ndarray:
+        """Slot indices of the complete episodes, oldest first."""
+        return (self.slot - self.complete + np.arange(self.complete)) % self.slots
+
+
+class Queries(NamedTuple):
+    sa1: np.ndarray  # (n, H, D) segment 1: concat(s, a) per step
+    sa2: np.ndarray
+    r1: np.ndarray  # (n, H) true rewards, seen by the teacher only
+    r2: np.ndarray
+
+
+def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
+    """n pairs of segments, episodes and start offsets uniform with replacement (BPref's draw order:
+    episodes of segment 2, of segment 1, offsets of segment 2, of segment 1). With bpref_quirks a segment
+    never contains an episode's last step (offsets in [0, T - H)); else offsets are in [0, T - H]."""
+    episodes, horizon = pool.episodes(), pool.inputs.shape[1]
+    ep2, ep1 = (episodes[rng.integers(0, len(episodes), size=n)] for _ in range(2))
+    high = horizon - args.segment + (0 if args.bpref_quirks else 1)
+    t2, t1 = (rng.integers(0, high, size=n)[:, None] + np.arange(args.segment) for _ in range(2))
+    return Queries(pool.inputs[ep1[:, None], t1], pool.inputs[ep2[:, None], t2],
+                   pool.rewards[ep1[:, None], t1], pool.rewards[ep2[:, None], t2])
+
+
+# ==================================== VARIANT: QUERY SELECTION: begin ====================================
+def validate_selection(args: Args) -> None:
+    if args.n_clusters < 1 or args.attempts < 1 or args.max_iter < 0 or args.tol < 0:
+        raise ValueError("--n-clusters and --attempts must be >= 1, --max-iter and --tol >= 0")
+    if not 0 < args.pca_variance <= 1:
+        raise ValueError(f"--pca-variance must be in (0, 1], got {args.pca_variance}")
+    if args.pca_components is not None and args.pca_components < 1:
+        raise ValueError(f"--pca-components must be >= 1, got {args.pca_components}")
+
+
+def zscore(x: np.ndarray) -> np.ndarray:
+    """Per-feature standardisation; a constant feature keeps std 1 (and becomes 0)."""
+    std = x.std(0)
+    return (x - x.mean(0)) / np.where(std > 0, std, 1.0)
+
+
+def pca(x: np.ndarray, variance: float = 0.95, components: Optional[int] = None) -> tuple:
+    """Projection onto the leading principal components and their explained-variance ratios.
+    Fewer points than features: eigendecomposition of the Gram matrix X X^T (n x n), else of X^T X."""
+    xc = x - x.mean(0)
+    if len(xc) <= xc.shape[1]:
+        eigval, eigvec = np.linalg.eigh(xc @ xc.T)
+        eigval, eigvec = eigval[::-1].clip(min=0), eigvec[:, ::-1]
+        projection = eigvec * np.sqrt(eigval)  # X V = U S
+    else:
+        eigval, eigvec = np.linalg.eigh(xc.T @ xc)
+        eigval, eigvec = eigval[::-1].clip(min=0), eigvec[:, ::-1]
+        projection = xc @ eigvec
+    total = eigval.sum()
+    ratio = eigval / total if total > 0 else np.zeros_like(eigval)
+    rank = max(1, int((eigval > eigval[0] * 1e-12).sum())) if total > 0 else 1
+    keep = components if components is not None else int(np.searchsorted(np.cumsum(ratio), variance, "right")) + 1
+    keep = min(keep, rank)
+    return projection[:, :keep], ratio[:keep]
+
+
+def pairwise_distance(x: np.ndarray, y: np.ndarray, metric: str) -> np.ndarray:
+    """(len(x), len(y)) distances; Manhattan in row blocks to bound memory."""
+    if metric == "euclidean":
+        sq = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * x @ y.T
+        return np.sqrt(sq.clip(min=0))
+    if metric == "cosine":
+        xn = x / np.where(np.linalg.norm(x, axis=1, keepdims=True) > 0, np.linalg.norm(x, axis=1, keepdims=True), 1)
+        yn = y / np.where(np.linalg.norm(y, axis=1, keepdims=True) > 0, np.linalg.norm(y, axis=1, keepdims=True), 1)
+        return (1.0 - xn @ yn.T).clip(min=0)
+    block = max(1, 2**24 // max(1, len(y) * x.shape[1]))
+    return np.concatenate([np.abs(x[s:s + block, None, :] - y[None, :, :]).sum(-1) for s in range(0, len(x), block)])
+
+
+def init_centroids(x: np.ndarray, k: int, method: str, metric: str, rng) -> np.ndarray:
+    """k initial centres, all data points (distinct points when there are enough)."""
+    n = len(x)
+    if method == "random":
+        return x[rng.choice(n, size=k, replace=n < k)]
+    chosen = [int(rng.integers(n))]
+    if method == "kmeans++":
+        for _ in range(1, k):
+            d2 = pairwise_distance(x, x[chosen], metric).min(1) ** 2
+            p = d2 / d2.sum() if d2.sum() > 0 else np.ones(n) / n
+            chosen.append(int(rng.choice(n, p=p)))
+        return x[chosen]
+    by_norm = np.argsort(np.linalg.norm(x, axis=1), kind="stable")  # minmax: largest, smallest, 2nd largest, ...
+    remaining = [int(i) for i in by_norm if i != chosen[0]]
+    for j in range(1, k):
+        if not remaining:
+            chosen.append(chosen[-1])
+        else:
+            chosen.append(remaining.pop(-1 if j % 2 == 1 else 0))
+    return x[chosen]
+
+
+def kmeans(x: np.ndarray, centroids: np.ndarray, metric: str, max_iter: int, tol: float) -> tuple:
+    """Lloyd iterations from the given centres: assign by `metric`, move each centre to its points' mean.
+    Returns (labels, centres, number of updates)."""
+    centroids = centroids.copy()
+    k, updates = len(centroids), 0
+    for updates in range(1, max_iter + 1):
+        labels = pairwise_distance(x, centroids, metric).argmin(1)
+        onehot = np.eye(k)[labels]
+        counts = onehot.sum(0)
+        new = np.where(counts[:, None] > 0, onehot.T @ x / counts.clip(min=1)[:, None], centroids)
+        shift = np.linalg.norm(new - centroids)
+        centroids = new
+        if shift <= tol:
+            break
+    return pairwise_distance(x, centroids, metric).argmin(1), centroids, updates
+
+
+def silhouette(x: np.ndarray, labels: np.ndarray, metric: str) -> float:
+    """Mean silhouette coefficient; a point alone in its cluster scores 0; nan with fewer than 2 clusters."""
+    _, labels = np.unique(labels, return_inverse=True)
+    k, n = labels.max() + 1, len(labels)
+    if not 1 < k < n:
+        return float("nan")
+    onehot = np.eye(k)[labels]
+    counts = onehot.sum(0)
+    sums = pairwise_distance(x, x, metric) @ onehot  # (n, k) summed distances to each cluster
+    own = counts[labels]
+    a = sums[np.arange(n), labels] / np.maximum(own - 1, 1)
+    mean_other = sums / counts
+    mean_other[np.arange(n), labels] = np.inf
+    b = mean_other.min(1)
+    s = np.where(own > 1, (b - a) / np.maximum(np.maximum(a, b), 1e-300), 0.0)
+    return float(s.mean())
+
+
+def davies_bouldin(x: np.ndarray, labels: np.ndarray) -> float:
+    """Mean over clusters of the worst (s_i + s_j) / d(c_i, c_j); lower is better; nan with fewer than 2 clusters."""
+    _, labels = np.unique(labels, return_inverse=True)
+    k = labels.max() + 1
+    if not 1 < k < len(labels):
+        return float("nan")
+    onehot = np.eye(k)[labels]
+    centres = onehot.T @ x / onehot.sum(0)[:, None]
+    spread = np.bincount(labels, weights=np.linalg.norm(x - centres[labels], axis=1)) / onehot.sum(0)
+    dist = np.linalg.norm(centres[:, None, :] - centres[None, :, :], axis=2)  # k x k, exact zeros on the diagonal
+    if np.allclose(spread, 0) or np.allclose(dist, 0):
+        return 0.0
+    dist[dist == 0] = np.inf
+    return float(((spread[:, None] + spread[None, :]) / dist).max(1).mean())
+
+
+def calinski_harabasz(x: np.ndarray, labels: np.ndarray) -> float:
+    """Between- over within-cluster dispersion, each per degree of freedom; higher is better."""
+    _, labels = np.unique(labels, return_inverse=True)
+    k, n = labels.max() + 1, len(labels)
+    if not 1 < k < n:
+        return float("nan")
+    onehot = np.eye(k)[labels]
+    counts = onehot.sum(0)
+    centres = onehot.T @ x / counts[:, None]
+    between = (counts * ((centres - x.mean(0)) ** 2).sum(1)).sum()
+    within = ((x - centres[labels]) ** 2).sum()
+    return 1.0 if within == 0 else float(between * (n - k) / (within * (k - 1)))
+
+
+def best_attempt(scores: list, score: str) -> int:
+    """Index of the best attempt (ties: the earliest). scores: (silhouette, davies_bouldin, calinski_harabasz) per
+    attempt; an undefined (nan) score is the worst."""
+    s = np.array(scores, dtype=np.float64) * np.array([1.0, -1.0, 1.0])  # every column: higher is better
+    valid = ~np.isnan(s)
+    if score != "combined":
+        j = ("silhouette", "davies-bouldin", "calinski-harabasz").index(score)
+        return int(np.argmax(np.where(valid[:, j], s[:, j], -np.inf)))
+    lo, hi = np.where(valid, s, np.inf).min(0), np.where(valid, s, -np.inf).max(0)
+    normalised = np.where(valid, (s - lo) / np.where(hi > lo, hi - lo, 1.0), -1.0)
+    return int(np.argmax(normalised.sum(1)))
+
+
+def split_budget(sizes: np.ndarray, n: int) -> np.ndarray:
+    """n picks spread as equally as possible over clusters of the given sizes (remainder to the largest);
+    a cluster too small for its share hands the rest on."""
+    if n > sizes.sum():
+        raise ValueError(f"cannot pick {n} of {sizes.sum()} candidates")
+    shares = np.zeros_like(sizes)
+    while shares.sum() < n:
+        open_ = np.flatnonzero(shares < sizes)
+        open_ = open_[np.lexsort((open_, -(sizes - shares)[open_]))]  # most spare room first
+        remaining = n - shares.sum()
+        give = np.full(len(open_), remaining // len(open_))
+        give[:remaining % len(open_)] += 1
+        shares[open_] += np.minimum(give, (sizes - shares)[open_])
+    return shares
+
+
+def pick_in_cluster(x: np.ndarray, members: np.ndarray, centre: np.ndarray, m: int, method: str, metric: str,
+                    rng) -> np.ndarray:
+    """m distinct members of one cluster."""
+    if m == 0:
+        return members[:0]
+    if method == "random":
+        return rng.choice(members, size=m, replace=False)
+    if method == "distance":
+        return members[np.argsort(pairwise_distance(x[members], centre[None], metric)[:, 0], kind="stable")[:m]]
+    picks = [int(rng.integers(len(members)))]  # farthest-point sampling
+    nearest = pairwise_distance(x[members], x[members[picks]], metric)[:, 0]
+    for _ in range(1, m):
+        nearest[picks] = -1.0
+        picks.append(int(np.argmax(nearest)))
+        nearest = np.minimum(nearest, pairwise_distance(x[members], x[members[picks[-1:]]], metric)[:, 0])
+    return members[picks]
+
+
+def cluster_select(features: np.ndarray, n: int, args: Args, rng) -> np.ndarray:
+    """Indices of n distinct candidates: z-score, PCA, k-means restarts, best by --score, per-cluster picks."""
+    if not np.isfinite(features).all():
+        raise ValueError("query candidates contain NaN or inf: cannot cluster them")
+    x = pca(zscore(features.astype(np.float64)), args.pca_variance, args.pca_components)[0]
+    k = min(args.n_clusters, len(x))
+    runs, scores = [], []
+    for _ in range(args.attempts):
+        method = args.init if args.init_per_attempt == "fixed" else str(rng.choice(["random", "kmeans++", "minmax"]))
+        labels, centres, _ = kmeans(x, init_centroids(x, k, method, args.distance, rng), args.distance,
+                                    args.max_iter, args.tol)
+        runs.append((labels, centres))
+        scores.append((silhouette(x, labels, args.distance), davies_bouldin(x, labels), calinski_harabasz(x, labels)))
+    labels, centres = runs[best_attempt(scores, args.score)]
+    shares = split_budget(np.bincount(labels, minlength=k), n)
+    return np.concatenate([pick_in_cluster(x, np.flatnonzero(labels == j), centres[j], shares[j], args.select,
+                                           args.distance, rng) for j in range(k)])
+
+
+def select_queries(pool: QueryPool, model: RewardEnsemble, n: int, args: Args, rng) -> Queries:
+    """Diverse Minmax KMeans: cluster large_batch * n uniform candidate pairs, pick n of them (docstring above)."""
+    candidates = sample_uniform(pool, n * args.large_batch, args, rng)
+    features = np.concatenate([candidates.sa1.reshape(len(candidates.sa1), -1),
+                               candidates.sa2.reshape(len(candidates.sa2), -1)], axis=1)
+    chosen = cluster_select(features, n, args, rng)
+    return Queries(*(part[chosen] for part in candidates))
+# ==================================== VARIANT: QUERY SELECTION: end ======================================
+
+
+# ----------------------------------------------------------------------------------------------
+# Main loop
+# ----------------------------------------------------------------------------------------------
+TRAIN_COLUMNS = ("step", "episode", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback",
+                 "actor_loss", "actor_entropy", "actor_target_entropy", "alpha_loss", "alpha_value", "batch_reward",
+                 "critic_loss", "critic_entropy", "critic_entropy_max", "critic_entropy_min", "critic_norm_entropy",
+                 "critic_norm_entropy_max", "critic_norm_entropy_min", "duration", "sps")
+EVAL_COLUMNS = ("step", "episode", "episode_reward", "episode_reward_std", "true_episode_reward", "total_feedback",
+                "labeled_feedback", "wall_time")
+SESSION_COLUMNS = ("step", "session", "queries", "labeled", "total_feedback", "labeled_feedback", "reward_accuracy",
+                   "reward_epochs", "thres_skip", "thres_equal", "select_time", "train_time", "relabel_time")
+TIMING_COLUMNS = ("duration", "sps", "wall_time", "select_time", "train_time", "relabel_time")
+
+
+def fail(message: str) -> None:
+    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
+    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu)."""
+    returns = []
+    for _ in range(episodes):
+        obs, done, total = env.reset(), False, 0.0
+        while not done:
+            obs, reward, done = env.step(agent.act(obs, deterministic=True))
+            total += reward
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def main(args: Args) -> dict:
+    args = resolve(args)
+    try:
+        env = DMCEnv(args.env, args.seed)
+        episode_length = env.episode_length
+        validate(args, episode_length)
+        variant = VARIANT + (f"_{args.tag}" if args.tag else "")
+        run_dir = run_dir_for(args.output_dir, args.env, variant, args.max_feedback, args.seed)
+        check_run_dir(run_dir, args.overwrite)
+    except ValueError as err:
+        fail(str(err))
+
+    rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    config = dict(dataclasses.asdict(args), variant=variant, run_dir=str(run_dir), device=str(device),
+                  episode_length=episode_length, python=platform.python_version(), torch=torch.__version__,
+                  threads=torch.get_num_threads())
+    print(json.dumps(config, indent=2))
+    try:
+        create_run_dir(run_dir, args.overwrite)
+    except OSError as err:
+        fail(f"cannot create run directory {run_dir}: {err.strerror}")
+    write_json(run_dir / "config.json", config)
+    logger = RunLogger(run_dir, dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS))
+
+    obs_dim, act_dim = env.obs_dim, env.act_dim
+    agent = SAC(obs_dim, act_dim, args, device)
+    buffer = ReplayBuffer(args.replay_buffer_capacity, obs_dim, act_dim, device)
+    reward_model = RewardEnsemble(obs_dim + act_dim, args, device)
+    prefs = PreferenceBuffer(args.max_feedback, args.segment, obs_dim + act_dim, device)
+    pool = QueryPool(100, episode_length, obs_dim, act_dim)
+    teacher = Teacher(args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip,
+                      args.teacher_eps_equal)
+    entropy_stats = RunningStd(device, args.bpref_quirks)
+    first_session = args.num_seed_steps + args.num_unsup_steps
+
+    step, episode, done, sessions = 0, 0, True, 0
+    total_feedback = labeled_feedback = interact_count = 0
+    recent_true_returns = collections.deque(maxlen=10)
+    last_eval, last_eval_step = float("nan"), -1
+    start = episode_start = time.time()
+    metrics: dict = collections.defaultdict(list)
+    bar = tqdm(total=args.num_train_steps, unit="step", dynamic_ncols=True, disable=None, mininterval=1.0)
+
+    def run_eval():
+        nonlocal last_eval, last_eval_step
+        mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
+        last_eval, last_eval_step = mean, step
+        logger.log("eval", dict(step=step, episode=episode, episode_reward=mean, episode_reward_std=std,
+                                true_episode_reward=mean, total_feedback=total_feedback,
+                                labeled_feedback=labeled_feedback, wall_time=time.time() - start), step)
+
+    def feedback_session(first: bool):
+        nonlocal total_feedback, labeled_feedback, sessions
+        n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - total_feedback)
+        teacher.set_thresholds(np.mean(recent_true_returns) * args.segment / episode_length, first, args.bpref_quirks)
+        t0 = time.time()
+        if first:  # the first session is always uniform (BPref)
+            queries = sample_uniform(pool, n, args, rngs["queries"])
+        else:
+            queries = select_queries(pool, reward_model, n, args, rngs["queries"])
+        t1 = time.time()
+        kept, labels = teacher.label(queries.r1, queries.r2, rngs["queries"])
+        prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
+        total_feedback, labeled_feedback, sessions = total_feedback + n, labeled_feedback + len(labels), sessions + 1
+        accuracy, epochs = train_reward(reward_model, prefs, args, rngs["queries"])
+        t2 = time.time()
+        buffer.relabel(reward_model)
+        logger.log("sessions", dict(step=step, session=sessions, queries=n, labeled=len(labels),
+                                    total_feedback=total_feedback, labeled_feedback=labeled_feedback,
+                                    reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip,
+                                    thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=t2 - t1,
+                                    relabel_time=time.time() - t2), step)
+
+    while step < args.num_train_steps:
+        if done:
+            obs, done = env.reset(), False
+            episode_reward = true_episode_reward = 0.0
+            episode_step, episode, episode_start = 0, episode + 1, time.time()
+
+        out = None
+        if step < args.num_seed_steps:
+            action = rngs["actions"].uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
+        else:
+            action = agent.act(obs, deterministic=False)
+
+        if step == first_session:
+            feedback_session(first=True)
+            agent.reset_critic()
+            for i in range(args.reset_update):
+                batch = buffer.sample(args.batch_size, rngs["replay"])
+                out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
+            interact_count = 0
+        elif step > first_session:
+            if total_feedback < args.max_feedback and interact_count == args.num_interact:
+                feedback_session(first=False)
+                interact_count = 0
+            batch = buffer.sample(args.batch_size, rngs["replay"])
+            out = agent.update(*batch, update_target=step % args.critic_target_update_frequency == 0)
+        elif step > args.num_seed_steps:
+            out = pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"],
+                                  update_target=step % args.critic_target_update_frequency == 0)
+        for k, v in (out or {}).items():
+            metrics[k].append(v)
+
+        next_obs, reward, done = env.step(action)
+        sa = torch.as_tensor(np.concatenate([obs, action]), device=device)
+        reward_hat = reward_model.predict(sa.unsqueeze(0)).item()
+        episode_reward += reward_hat
+        true_episode_reward += reward
+        pool.add(obs, action, reward, done)
+        buffer.add(obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
+        obs = next_obs
+        episode_step, step, interact_count = episode_step + 1, step + 1, interact_count + 1
+        bar.update(1)
+
+        if done:
+            duration = time.time() - episode_start
+            if step > args.num_seed_steps:
+                row = {k: torch.stack(v).float().mean().item() for k, v in metrics.items()}
+                row.update(step=step, episode=episode, episode_reward=episode_reward,
+                           true_episode_reward=true_episode_reward, total_feedback=total_feedback,
+                           labeled_feedback=labeled_feedback, actor_target_entropy=agent.target_entropy,
+                           duration=duration, sps=episode_step / duration)
+                logger.log("train", row, step)
+            metrics.clear()
+            recent_true_returns.append(true_episode_reward)
+            if step // args.eval_frequency > (step - episode_step) // args.eval_frequency:
+                run_eval()  # at the first episode end at or after each multiple of eval_frequency
+            bar.set_postfix(eval=f"{last_eval:.1f}", feedback=f"{total_feedback}/{args.max_feedback}", refresh=False)
+
+    bar.close()
+    if last_eval_step != step:
+        run_eval()  # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
+    save_torch(run_dir / "model_final.pt", dict(actor=agent.actor.state_dict(), critic=agent.critic.state_dict(),
+                                                critic_target=agent.critic_target.state_dict(),
+                                                log_alpha=agent.log_alpha.detach().cpu(),
+                                                reward_model=reward_model.state_dict()))
+    logger.close()
+    summary = dict(step=step, episode=episode, final_eval_return=last_eval, total_feedback=total_feedback,
+                   labeled_feedback=labeled_feedback, sessions=sessions, wall_time=time.time() - start)
+    write_json(run_dir / DONE, summary)
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
