@@ -8,9 +8,9 @@ deviation over members of P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg
 predicted segment return (BPref's disagreement score). The reward_batch candidates of highest disagreement
 give the first segments and the reward_batch candidates of lowest disagreement give the second segments:
 query i pairs the first segment of the i-th most disputed candidate with the second segment of the i-th
-least disputed one (ties broken by candidate order). With large_batch >= 2 the two groups are disjoint,
-so exactly reward_batch distinct pairs are asked. The default reward model is the dissertation's diverse
-ensemble (--ensemble diverse).
+least disputed one (one ranking, ties in candidate order). With large_batch >= 2 the two groups are
+disjoint even under ties, so exactly reward_batch distinct pairs are asked. The default reward model is
+the dissertation's diverse ensemble (--ensemble diverse).
 """
 import collections
 import dataclasses
@@ -574,9 +574,10 @@ def disagreement(model: RewardEnsemble, q: Queries) -> np.ndarray:
 
 
 def extreme_pairs(score: np.ndarray, n: int) -> tuple:
-    """Candidate indices (first, second): the n highest scores, in decreasing order, and the n lowest, increasing."""
+    """Candidate indices (first, second): the n highest scores, decreasing, and the n lowest, increasing. Both
+    come from one ranking, so the groups never overlap when there are at least 2n candidates, ties or not."""
     order = np.argsort(-score, kind="stable")
-    return order[:n], np.argsort(score, kind="stable")[:n]
+    return order[:n], order[::-1][:n]
 
 
 def select_queries(pool: QueryPool, model: RewardEnsemble, n: int, args: Args, rng) -> Queries:

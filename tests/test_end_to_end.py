@@ -65,3 +65,17 @@ def test_every_option_path_runs_on_quadruped(tmp_path):
     assert all(float(r["thres_skip"]) > 0 and float(r["thres_equal"]) > 0 for r in sessions)
     done = json.loads((run / "DONE").read_text())
     assert done["total_feedback"] == 30 and done["labeled_feedback"] == sum(labeled)
+
+
+def test_sac_true_reward_runs_on_the_same_schedule(tmp_path, small_runs):
+    flags = [f for f in SMALL_FLAGS]
+    for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):  # no feedback flags
+        i = flags.index(flag)
+        del flags[i:i + 2]
+    run_script("sac_true_reward.py", "--env", "walker_walk", "--seed", "7", *flags, "--output-dir", str(tmp_path))
+    run = tmp_path / "walker_walk" / "sac_true_reward" / "feedback0" / "seed7"
+    assert {p.name for p in run.iterdir()} == {p.name for p in small_runs[0].iterdir()} - {"sessions.csv"}
+    train, evals = read_csv(run / "train.csv"), read_csv(run / "eval.csv")
+    assert list(train[0]) == list(read_csv(small_runs[0] / "train.csv")[0])
+    assert [int(r["step"]) for r in evals] == [1000, 2000, 3000]
+    assert all(r["episode_reward"] == r["true_episode_reward"] and r["total_feedback"] == "0" for r in train)

@@ -43,3 +43,19 @@ def test_shared_parts_are_identical_to_the_baseline(script):
     base, other = shared_lines("pebble_uniform.py"), shared_lines(script)
     diff = list(difflib.unified_diff(base, other, "pebble_uniform.py", script, lineterm="", n=1))
     assert not diff, "shared parts drifted from pebble_uniform.py:\n" + "\n".join(diff[:60])
+
+
+def top_level_sources(name: str) -> dict:
+    src = (ROOT / name).read_text()
+    return {node.name: ast.get_source_segment(src, node) for node in ast.parse(src).body
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+
+
+def test_sac_true_reward_shares_the_baseline_code_verbatim():
+    """sac_true_reward.py has its own Args, resolve, validate and main; everything else it has is the baseline's."""
+    base, sac = top_level_sources("pebble_uniform.py"), top_level_sources("sac_true_reward.py")
+    own = {"Args", "resolve", "validate", "main"}
+    shared = set(sac) - own
+    assert {"SAC", "Actor", "DoubleQ", "ReplayBuffer", "knn_distance", "RunningStd", "pretrain_update", "evaluate"} <= shared
+    for name in sorted(shared):
+        assert name in base and sac[name] == base[name], f"{name} drifted from pebble_uniform.py"

@@ -1,0 +1,488 @@
+"""SAC on the true environment reward, with PEBBLE's SAC and schedule: the upper bound of every PbRL figure.
+
+    python sac_true_reward.py --env walker_walk --seed 1
+
+The same networks, SAC update, replay buffer, state-entropy pre-training and evaluation as pebble_uniform.py
+(a test checks that every function and class the two share is identical), on the same timeline: random seed
+steps, state-entropy pre-training, then at step num_seed_steps + num_unsup_steps the critic and its
+optimiser are reset and reset_update updates run, and from then on one update per step. The difference:
+the replay buffer holds the true reward, there is no reward model and no feedback. (BPref's own SAC
+baselines use 5000 seed steps and no pre-training; this script keeps PEBBLE's schedule so that the
+reward is the only thing that differs.) Runs are written to runs/{env}/sac_true_reward/feedback0/seed{S}/
+with the baseline's eval.csv and train.csv columns (feedback counters 0) and no sessions.csv.
+"""
+import collections
+import dataclasses
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from tqdm import tqdm
+
+from common.env import DMCEnv
+from common.logger import RunLogger
+from common.rundir import DONE, check_run_dir, create_run_dir, run_dir_for, save_torch, write_json
+from common.seeding import seed_everything
+
+
+@dataclass
+class Args:
+    env: str = "walker_walk"
+    """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
+    seed: int = 1
+    """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
+    num_seed_steps: int = 1000
+    """steps of uniformly random actions at the start"""
+    num_unsup_steps: Optional[int] = None
+    """steps of state-entropy pre-training after the seed steps (preset; else 5000)"""
+    num_train_steps: Optional[int] = None
+    """total environment steps (preset; else 1000000)"""
+    actor_lr: Optional[float] = None
+    """actor Adam learning rate (preset; else 1e-4)"""
+    critic_lr: Optional[float] = None
+    """critic Adam learning rate (preset; else 1e-4)"""
+    alpha_lr: float = 1e-4
+    """temperature Adam learning rate"""
+    batch_size: int = 1024
+    """SAC minibatch size"""
+    hidden_dim: int = 1024
+    """hidden units of the actor and critic MLPs"""
+    hidden_depth: int = 2
+    """hidden layers of the actor and critic MLPs"""
+    init_temperature: float = 0.1
+    """initial SAC temperature alpha"""
+    critic_tau: float = 0.005
+    """soft target-update rate"""
+    critic_target_update_frequency: int = 2
+    """environment steps between target-critic updates"""
+    discount: float = 0.99
+    """discount factor"""
+    top_k: int = 5
+    """k of the k-nearest-neighbour state-entropy reward"""
+    reset_update: int = 100
+    """SAC updates right after the critic reset at the first feedback session"""
+    eval_frequency: int = 10000
+    """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
+    num_eval_episodes: int = 10
+    """episodes per evaluation, deterministic policy, on a separate env"""
+    replay_buffer_capacity: Optional[int] = None
+    """replay buffer size (default: num_train_steps, so it never wraps)"""
+    bpref_quirks: bool = True
+    """BPref's running-std quirk of the pre-training normaliser (README); --no-bpref-quirks for the corrected one"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """matmul precision of the SAC networks (bf16: autocast, fp32 master weights)"""
+    cuda: bool = True
+    """use the GPU when one is available"""
+    torch_deterministic: bool = True
+    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
+    num_threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
+    output_dir: str = "runs"
+    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
+    tag: str = ""
+    """optional suffix of the variant directory, to keep runs with other flags apart"""
+    overwrite: bool = False
+    """replace an existing run directory"""
+
+
+# The SAC part of the dissertation's section 4.1 commands (BPref's scripts); other envs use BPref's yaml defaults.
+PRESETS = {
+    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_unsup_steps=9000),
+    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=9000),
+}
+YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000)
+VARIANT = Path(__file__).stem
+
+
+def resolve(args: Args) -> Args:
+    """Fills every flag the user did not give: env preset, then BPref's defaults, then derived values."""
+    preset = PRESETS.get(args.env, YAML_DEFAULTS)
+    args = dataclasses.replace(args, **{k: v for k, v in preset.items() if getattr(args, k) is None})
+    if args.replay_buffer_capacity is None:
+        args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
+    return args
+
+
+def validate(args: Args, episode_length: int) -> None:
+    """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
+    for name in ("num_train_steps", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency",
+                 "num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    for name in ("actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
+        raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
+    if args.num_seed_steps + args.num_unsup_steps >= args.num_train_steps:
+        raise ValueError(f"num_seed_steps + num_unsup_steps = {args.num_seed_steps + args.num_unsup_steps} must be "
+                         f"below --num-train-steps {args.num_train_steps}")
+    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
+        raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC networks
+# ----------------------------------------------------------------------------------------------
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
+    layers, d = [], in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def orthogonal_init(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):
+        nn.init.orthogonal_(m.weight)
+        nn.init.zeros_(m.bias)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian; log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, depth, 2 * act_dim)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs):
+        mu, raw = self.net(obs).float().chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
+        return mu, log_std
+
+    def sample(self, obs):
+        """Reparameterised action and its log-probability (exact tanh Jacobian), shape (B, 1)."""
+        mu, log_std = self(obs)
+        eps = torch.randn_like(mu)
+        u = mu + log_std.exp() * eps
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1, keepdim=True)
+        return torch.tanh(u), log_prob
+
+
+class DoubleQ(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.q2 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs, act):
+        x = torch.cat([obs, act], dim=-1)
+        return self.q1(x).float(), self.q2(x).float()
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC
+# ----------------------------------------------------------------------------------------------
+class SAC:
+    def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
+        self.args, self.device = args, device
+        self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
+        self.actor = Actor(*self.dims).to(device)
+        self.reset_critic()
+        self.log_alpha = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
+        self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+    def reset_critic(self) -> None:
+        """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
+        self.critic = DoubleQ(*self.dims).to(self.device)
+        self.critic_target = DoubleQ(*self.dims).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
+        a = torch.tanh(self.actor(x)[0]) if deterministic else self.actor.sample(x)[0]
+        return a.clamp(-1, 1)[0].cpu().numpy()
+
+    @torch.no_grad()
+    def target_value(self, reward, next_obs, not_done):
+        """y = r + discount * not_done * (min(Q1', Q2')(s', a') - alpha * log pi(a'|s')), a' ~ pi(.|s')."""
+        with self.autocast:
+            next_act, next_logp = self.actor.sample(next_obs)
+            tq1, tq2 = self.critic_target(next_obs, next_act)
+        v = torch.min(tq1, tq2) - self.log_alpha.exp() * next_logp
+        return reward + self.args.discount * not_done * v
+
+    def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
+        """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
+        target = self.target_value(reward, next_obs, not_done)
+        with self.autocast:
+            q1, q2 = self.critic(obs, act)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
+        with self.autocast:
+            new_act, logp = self.actor.sample(obs)
+            pq1, pq2 = self.critic(obs, new_act)
+        alpha = self.log_alpha.exp().detach()
+        actor_loss = (alpha * logp - torch.min(pq1, pq2)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        self.critic.requires_grad_(True)
+
+        alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        if update_target:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
+                                     self.args.critic_tau)
+        return dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
+                    alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
+
+
+class ReplayBuffer:
+    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring)."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.capacity, self.device, self.idx, self.size = capacity, device, 0, 0
+        self.obs = torch.zeros((capacity, obs_dim), device=device)
+        self.next_obs = torch.zeros((capacity, obs_dim), device=device)
+        self.act = torch.zeros((capacity, act_dim), device=device)
+        self.reward = torch.zeros((capacity, 1), device=device)
+        self.not_done = torch.ones((capacity, 1), device=device)  # DMC: time limits only, always bootstrapped
+
+    def add(self, obs, act, reward: float, next_obs, not_done: float) -> None:
+        i = self.idx
+        self.obs[i] = torch.as_tensor(obs)
+        self.act[i] = torch.as_tensor(act)
+        self.reward[i] = reward
+        self.next_obs[i] = torch.as_tensor(next_obs)
+        self.not_done[i] = not_done
+        self.idx = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int, rng: np.random.Generator):
+        """Uniform with replacement over every stored transition."""
+        i = torch.from_numpy(rng.integers(0, self.size, size=batch)).to(self.device)
+        return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
+
+    @torch.inference_mode()
+    def relabel(self, reward_model: "RewardEnsemble", chunk: int = 4096) -> None:
+        """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
+        for s in range(0, self.size, chunk):
+            e = min(s + chunk, self.size)
+            self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Unsupervised pre-training: k-NN state-entropy reward
+# ----------------------------------------------------------------------------------------------
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768) -> torch.Tensor:
+    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
+    best = None
+    for s in range(0, len(ref), chunk):
+        d = torch.cdist(x, ref[s:s + chunk])
+        d = d if best is None else torch.cat([best, d], dim=1)
+        best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
+    return best[:, k]
+
+
+class RunningStd:
+    """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
+    (mean + delta + B/n instead of mean + delta * B/n, spec 3.1) and the batch variance is unbiased."""
+
+    def __init__(self, device: torch.device, bpref_quirks: bool):
+        self.quirks = bpref_quirks
+        self.mean = torch.zeros((), device=device)
+        self.var = torch.ones((), device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        b = x.numel()
+        b_mean, b_var = x.mean(), x.var(unbiased=self.quirks)
+        delta, n = b_mean - self.mean, self.count + b
+        self.mean = self.mean + delta + b / n if self.quirks else self.mean + delta * b / n
+        self.var = (self.var * self.count + b_var * b + delta.pow(2) * self.count * b / n) / n
+        self.count = n
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.var.sqrt()
+
+
+def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
+    """One SAC update on the intrinsic reward r = d_k(s) / running std, d_k over every stored state."""
+    obs, act, reward, next_obs, not_done = buffer.sample(args.batch_size, rng)
+    with torch.no_grad():
+        dist = knn_distance(obs, buffer.obs[:buffer.size], args.top_k).unsqueeze(-1)
+        stats.update(dist)
+        intrinsic = dist / stats.std
+    metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)
+    metrics.update(batch_reward=reward.mean(), critic_entropy=dist.mean(), critic_entropy_max=dist.max(),
+                   critic_entropy_min=dist.min(), critic_norm_entropy=intrinsic.mean(),
+                   critic_norm_entropy_max=intrinsic.max(), critic_norm_entropy_min=intrinsic.min())
+    return metrics
+
+
+def fail(message: str) -> None:
+    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
+    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu)."""
+    returns = []
+    for _ in range(episodes):
+        obs, done, total = env.reset(), False, 0.0
+        while not done:
+            obs, reward, done = env.step(agent.act(obs, deterministic=True))
+            total += reward
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+# ----------------------------------------------------------------------------------------------
+# Main loop
+# ----------------------------------------------------------------------------------------------
+TRAIN_COLUMNS = ("step", "episode", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback",
+                 "actor_loss", "actor_entropy", "actor_target_entropy", "alpha_loss", "alpha_value", "batch_reward",
+                 "critic_loss", "critic_entropy", "critic_entropy_max", "critic_entropy_min", "critic_norm_entropy",
+                 "critic_norm_entropy_max", "critic_norm_entropy_min", "duration", "sps")
+EVAL_COLUMNS = ("step", "episode", "episode_reward", "episode_reward_std", "true_episode_reward", "total_feedback",
+                "labeled_feedback", "wall_time")
+
+
+def main(args: Args) -> dict:
+    args = resolve(args)
+    try:
+        env = DMCEnv(args.env, args.seed)
+        validate(args, env.episode_length)
+        variant = VARIANT + (f"_{args.tag}" if args.tag else "")
+        run_dir = run_dir_for(args.output_dir, args.env, variant, 0, args.seed)
+        check_run_dir(run_dir, args.overwrite)
+    except ValueError as err:
+        fail(str(err))
+
+    rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    config = dict(dataclasses.asdict(args), variant=variant, run_dir=str(run_dir), device=str(device),
+                  episode_length=env.episode_length, python=platform.python_version(), torch=torch.__version__,
+                  threads=torch.get_num_threads())
+    print(json.dumps(config, indent=2))
+    try:
+        create_run_dir(run_dir, args.overwrite)
+    except OSError as err:
+        fail(f"cannot create run directory {run_dir}: {err.strerror}")
+    write_json(run_dir / "config.json", config)
+    logger = RunLogger(run_dir, dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS))
+
+    obs_dim, act_dim = env.obs_dim, env.act_dim
+    agent = SAC(obs_dim, act_dim, args, device)
+    buffer = ReplayBuffer(args.replay_buffer_capacity, obs_dim, act_dim, device)
+    entropy_stats = RunningStd(device, args.bpref_quirks)
+    reset_step = args.num_seed_steps + args.num_unsup_steps
+
+    step, episode, done = 0, 0, True
+    last_eval, last_eval_step = float("nan"), -1
+    start = episode_start = time.time()
+    metrics: dict = collections.defaultdict(list)
+    bar = tqdm(total=args.num_train_steps, unit="step", dynamic_ncols=True, disable=None, mininterval=1.0)
+
+    def run_eval():
+        nonlocal last_eval, last_eval_step
+        mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
+        last_eval, last_eval_step = mean, step
+        logger.log("eval", dict(step=step, episode=episode, episode_reward=mean, episode_reward_std=std,
+                                true_episode_reward=mean, total_feedback=0, labeled_feedback=0,
+                                wall_time=time.time() - start), step)
+
+    while step < args.num_train_steps:
+        if done:
+            obs, done = env.reset(), False
+            episode_reward = 0.0
+            episode_step, episode, episode_start = 0, episode + 1, time.time()
+
+        out = None
+        if step < args.num_seed_steps:
+            action = rngs["actions"].uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
+        else:
+            action = agent.act(obs, deterministic=False)
+
+        if step == reset_step:
+            agent.reset_critic()
+            for i in range(args.reset_update):
+                batch = buffer.sample(args.batch_size, rngs["replay"])
+                out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
+        elif step > reset_step:
+            batch = buffer.sample(args.batch_size, rngs["replay"])
+            out = agent.update(*batch, update_target=step % args.critic_target_update_frequency == 0)
+        elif step > args.num_seed_steps:
+            out = pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"],
+                                  update_target=step % args.critic_target_update_frequency == 0)
+        for k, v in (out or {}).items():
+            metrics[k].append(v)
+
+        next_obs, reward, done = env.step(action)
+        episode_reward += reward
+        buffer.add(obs, action, reward, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
+        obs = next_obs
+        episode_step, step = episode_step + 1, step + 1
+        bar.update(1)
+
+        if done:
+            duration = time.time() - episode_start
+            if step > args.num_seed_steps:
+                row = {k: torch.stack(v).float().mean().item() for k, v in metrics.items()}
+                row.update(step=step, episode=episode, episode_reward=episode_reward,
+                           true_episode_reward=episode_reward, total_feedback=0, labeled_feedback=0,
+                           actor_target_entropy=agent.target_entropy, duration=duration, sps=episode_step / duration)
+                logger.log("train", row, step)
+            metrics.clear()
+            if step // args.eval_frequency > (step - episode_step) // args.eval_frequency:
+                run_eval()  # at the first episode end at or after each multiple of eval_frequency
+            bar.set_postfix(eval=f"{last_eval:.1f}", refresh=False)
+
+    bar.close()
+    if last_eval_step != step:
+        run_eval()
+    save_torch(run_dir / "model_final.pt", dict(actor=agent.actor.state_dict(), critic=agent.critic.state_dict(),
+                                                critic_target=agent.critic_target.state_dict(),
+                                                log_alpha=agent.log_alpha.detach().cpu()))
+    logger.close()
+    summary = dict(step=step, episode=episode, final_eval_return=last_eval, total_feedback=0, labeled_feedback=0,
+                   wall_time=time.time() - start)
+    write_json(run_dir / DONE, summary)
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
