@@ -35,6 +35,7 @@ import dataclasses
 import json
 import math
 import platform
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -49,9 +50,10 @@ import torch.nn.functional as F
 import tyro
 from tqdm import tqdm
 
+from common import checkpoint
 from common.env import DMCEnv
 from common.logger import RunLogger
-from common.rundir import DONE, check_run_dir, create_run_dir, run_dir_for, save_torch, write_json
+from common.rundir import DONE, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
 from common.seeding import seed_everything
 from common.teacher import EQUAL, Teacher
 
@@ -142,6 +144,10 @@ class Args:
     """optional suffix of the variant directory, to keep runs with other flags apart"""
     overwrite: bool = False
     """replace an existing run directory"""
+    resume: Literal["auto", "never"] = "auto"
+    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
+    checkpoint_every: int = 20000
+    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
     # ============================== VARIANT ARGS: begin ==============================
     ensemble: Literal["pebble", "diverse"] = "diverse"
     """reward ensemble: pebble (identical members) or diverse (the dissertation's three architectures)"""
@@ -198,7 +204,8 @@ def validate(args: Args, episode_length: int) -> None:
     """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
     for name in ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch",
                  "ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency",
-                 "num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency"):
+                 "num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency",
+                 "checkpoint_every"):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
@@ -316,6 +323,17 @@ class SAC:
         self.critic_target.requires_grad_(False)
         self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
 
+    def state_dict(self) -> dict:
+        parts = dict(actor=self.actor, critic=self.critic, critic_target=self.critic_target, actor_opt=self.actor_opt,
+                     critic_opt=self.critic_opt, alpha_opt=self.alpha_opt)
+        return dict({k: v.state_dict() for k, v in parts.items()}, log_alpha=self.log_alpha.detach().clone())
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
+            getattr(self, k).load_state_dict(state[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         x = torch.as_tensor(obs, device=self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
@@ -390,6 +408,23 @@ class ReplayBuffer:
         """Uniform with replacement over every stored transition."""
         i = torch.from_numpy(rng.integers(0, self.size, size=batch)).to(self.device)
         return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
+
+    def state_dict(self) -> dict:
+        """The stored transitions, compactly: next_obs only where it is not the next slot's obs (episode ends)."""
+        n = self.size
+        following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
+        differs = (self.next_obs[:n] != following).any(1)
+        return dict(idx=self.idx, size=n, obs=self.obs[:n].cpu(), act=self.act[:n].cpu(),
+                    reward=self.reward[:n].cpu(), not_done=self.not_done[:n].cpu(),
+                    next_at=differs.nonzero()[:, 0].cpu(), next_obs=self.next_obs[:n][differs].cpu())
+
+    def load_state_dict(self, state: dict) -> None:
+        n = self.size = state["size"]
+        self.idx = state["idx"]
+        for k in ("obs", "act", "reward", "not_done"):
+            getattr(self, k)[:n] = state[k].to(self.device)
+        self.next_obs[:n] = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
+        self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
     def relabel(self, reward_model: "RewardEnsemble", chunk: int = 4096) -> None:
@@ -523,6 +558,15 @@ class PreferenceBuffer:
         self.label[s:e] = torch.as_tensor(labels)
         self.size = e
 
+    def state_dict(self) -> dict:
+        n = self.size
+        return dict(size=n, seg1=self.seg1[:n].cpu(), seg2=self.seg2[:n].cpu(), label=self.label[:n].cpu())
+
+    def load_state_dict(self, state: dict) -> None:
+        self.size = n = state["size"]
+        for k in ("seg1", "seg2", "label"):
+            getattr(self, k)[:n] = state[k].to(getattr(self, k).device)
+
 
 def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batch: int = 128) -> float:
     """One epoch over every stored pair: per-member permutations, member losses summed, one Adam step per
@@ -577,6 +621,12 @@ class QueryPool:
                 raise RuntimeError(f"episode ended after {self.t} steps; the query pool needs fixed-length episodes")
             self.complete = min(self.complete + 1, self.slots - 1)
             self.slot, self.t = (self.slot + 1) % self.slots, 0
+
+    def state_dict(self) -> dict:
+        return dict(vars(self))
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self).update(state)
 
     def episodes(self) -> np.ndarray:
         """Slot indices of the complete episodes, oldest first."""
@@ -845,6 +895,24 @@ def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
     return float(np.mean(returns)), float(np.std(returns))
 
 
+@dataclass
+class Progress:
+    """The loop's counters; saved in every checkpoint."""
+    step: int = 0
+    episode: int = 0
+    episode_step: int = 0
+    done: bool = True
+    episode_reward: float = 0.0  # sum of r_hat over the episode, as predicted when each step was taken
+    true_episode_reward: float = 0.0
+    total_feedback: int = 0
+    labeled_feedback: int = 0
+    interact_count: int = 0
+    sessions: int = 0
+    last_eval: float = float("nan")
+    last_eval_step: int = -1
+    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
+
+
 def main(args: Args) -> dict:
     args = resolve(args)
     try:
@@ -853,9 +921,13 @@ def main(args: Args) -> dict:
         validate(args, episode_length)
         variant = VARIANT + (f"_{args.tag}" if args.tag else "")
         run_dir = run_dir_for(args.output_dir, args.env, variant, args.max_feedback, args.seed)
-        check_run_dir(run_dir, args.overwrite)
+        plan = plan_run_dir(run_dir, args.overwrite, args.resume, dataclasses.asdict(args))
+        saved = checkpoint.load(run_dir) if plan == "resume" else None
     except ValueError as err:
         fail(str(err))
+    if plan == "finished":
+        print(f"{run_dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
+        return json.loads((run_dir / DONE).read_text())
 
     rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
@@ -864,12 +936,14 @@ def main(args: Args) -> dict:
                   episode_length=episode_length, python=platform.python_version(), torch=torch.__version__,
                   threads=torch.get_num_threads())
     print(json.dumps(config, indent=2))
-    try:
-        create_run_dir(run_dir, args.overwrite)
-    except OSError as err:
-        fail(f"cannot create run directory {run_dir}: {err.strerror}")
-    write_json(run_dir / "config.json", config)
-    logger = RunLogger(run_dir, dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS))
+    if saved is None:
+        if plan == "restart":
+            print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
+        try:
+            create_run_dir(run_dir, clear=plan == "restart" or args.overwrite)
+        except OSError as err:
+            fail(f"cannot create run directory {run_dir}: {err.strerror}")
+        write_json(run_dir / "config.json", config)
 
     obs_dim, act_dim = env.obs_dim, env.act_dim
     agent = SAC(obs_dim, act_dim, args, device)
@@ -881,26 +955,67 @@ def main(args: Args) -> dict:
                       args.teacher_eps_equal)
     entropy_stats = RunningStd(device, args.bpref_quirks)
     first_session = args.num_seed_steps + args.num_unsup_steps
-
-    step, episode, done, sessions = 0, 0, True, 0
-    total_feedback = labeled_feedback = interact_count = 0
+    p, obs = Progress(), None
     recent_true_returns = collections.deque(maxlen=10)
-    last_eval, last_eval_step = float("nan"), -1
-    start = episode_start = time.time()
     metrics: dict = collections.defaultdict(list)
-    bar = tqdm(total=args.num_train_steps, unit="step", dynamic_ncols=True, disable=None, mininterval=1.0)
+
+    def snapshot() -> dict:
+        """Everything the rest of the run depends on."""
+        return dict(progress=dataclasses.asdict(p), obs=obs, recent_true_returns=list(recent_true_returns),
+                    metrics={k: torch.stack(v).cpu() for k, v in metrics.items()}, agent=agent.state_dict(),
+                    buffer=buffer.state_dict(), reward_model=reward_model.state_dict(),
+                    reward_opt=reward_model.opt.state_dict(), prefs=prefs.state_dict(), pool=pool.state_dict(),
+                    teacher=dataclasses.asdict(teacher), entropy_stats=vars(entropy_stats).copy(),
+                    env=env.get_state(), eval_env=eval_env.get_state(), rng=checkpoint.rng_state(rngs),
+                    log_rows=logger.row_counts())
+
+    if saved is not None:
+        p = Progress(**saved["progress"])
+        obs = saved["obs"]
+        recent_true_returns.extend(saved["recent_true_returns"])
+        metrics.update({k: list(v.to(device)) for k, v in saved["metrics"].items()})
+        agent.load_state_dict(saved["agent"])
+        buffer.load_state_dict(saved["buffer"])
+        reward_model.load_state_dict(saved["reward_model"])
+        reward_model.opt.load_state_dict(saved["reward_opt"])
+        prefs.load_state_dict(saved["prefs"])
+        pool.load_state_dict(saved["pool"])
+        teacher = dataclasses.replace(teacher, **saved["teacher"])
+        vars(entropy_stats).update({k: v.to(device) if torch.is_tensor(v) else v
+                                    for k, v in saved["entropy_stats"].items()})
+        env.set_state(saved["env"])
+        eval_env.set_state(saved["eval_env"])
+        checkpoint.set_rng_state(saved["rng"], rngs)
+        print(f"resuming {run_dir} at step {p.step}", file=sys.stderr)
+    try:
+        logger = RunLogger(run_dir, dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS),
+                           resume=(saved["log_rows"], p.step) if saved is not None else None)
+    except ValueError as err:
+        fail(str(err))
+    del saved
+
+    stop = []  # the signal that asked the run to stop, checked at every step boundary
+
+    def on_signal(signum, frame):
+        if stop:
+            raise KeyboardInterrupt  # a second signal: stop now
+        stop.append(signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+        signal.signal(sig, on_signal)
+    start = episode_start = time.time() - p.elapsed
+    bar = tqdm(total=args.num_train_steps, initial=p.step, unit="step", dynamic_ncols=True, disable=None,
+               mininterval=1.0)
 
     def run_eval():
-        nonlocal last_eval, last_eval_step
         mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
-        last_eval, last_eval_step = mean, step
-        logger.log("eval", dict(step=step, episode=episode, episode_reward=mean, episode_reward_std=std,
-                                true_episode_reward=mean, total_feedback=total_feedback,
-                                labeled_feedback=labeled_feedback, wall_time=time.time() - start), step)
+        p.last_eval, p.last_eval_step = mean, p.step
+        logger.log("eval", dict(step=p.step, episode=p.episode, episode_reward=mean, episode_reward_std=std,
+                                true_episode_reward=mean, total_feedback=p.total_feedback,
+                                labeled_feedback=p.labeled_feedback, wall_time=time.time() - start), p.step)
 
     def feedback_session(first: bool):
-        nonlocal total_feedback, labeled_feedback, sessions
-        n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - total_feedback)
+        n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - p.total_feedback)
         teacher.set_thresholds(np.mean(recent_true_returns) * args.segment / episode_length, first, args.bpref_quirks)
         t0 = time.time()
         if first:  # the first session is always uniform (BPref)
@@ -910,83 +1025,101 @@ def main(args: Args) -> dict:
         t1 = time.time()
         kept, labels = teacher.label(queries.r1, queries.r2, rngs["queries"])
         prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
-        total_feedback, labeled_feedback, sessions = total_feedback + n, labeled_feedback + len(labels), sessions + 1
+        p.total_feedback, p.labeled_feedback = p.total_feedback + n, p.labeled_feedback + len(labels)
+        p.sessions += 1
         accuracy, epochs = train_reward(reward_model, prefs, args, rngs["queries"])
         t2 = time.time()
         buffer.relabel(reward_model)
-        logger.log("sessions", dict(step=step, session=sessions, queries=n, labeled=len(labels),
-                                    total_feedback=total_feedback, labeled_feedback=labeled_feedback,
+        logger.log("sessions", dict(step=p.step, session=p.sessions, queries=n, labeled=len(labels),
+                                    total_feedback=p.total_feedback, labeled_feedback=p.labeled_feedback,
                                     reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip,
                                     thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=t2 - t1,
-                                    relabel_time=time.time() - t2), step)
+                                    relabel_time=time.time() - t2), p.step)
 
-    while step < args.num_train_steps:
-        if done:
-            obs, done = env.reset(), False
-            episode_reward = true_episode_reward = 0.0
-            episode_step, episode, episode_start = 0, episode + 1, time.time()
+    def save_checkpoint():
+        t = time.time()
+        p.elapsed = t - start
+        size = checkpoint.save(run_dir, snapshot())
+        logger.tb.add_scalar("checkpoint/seconds", time.time() - t, p.step)
+        logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, p.step)
+
+    while p.step < args.num_train_steps:
+        if p.done:
+            obs, p.done = env.reset(), False
+            p.episode_reward = p.true_episode_reward = 0.0
+            p.episode_step, p.episode, episode_start = 0, p.episode + 1, time.time()
 
         out = None
-        if step < args.num_seed_steps:
+        if p.step < args.num_seed_steps:
             action = rngs["actions"].uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
         else:
             action = agent.act(obs, deterministic=False)
 
-        if step == first_session:
+        if p.step == first_session:
             feedback_session(first=True)
             agent.reset_critic()
             for i in range(args.reset_update):
                 batch = buffer.sample(args.batch_size, rngs["replay"])
                 out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
-            interact_count = 0
-        elif step > first_session:
-            if total_feedback < args.max_feedback and interact_count == args.num_interact:
+            p.interact_count = 0
+        elif p.step > first_session:
+            if p.total_feedback < args.max_feedback and p.interact_count == args.num_interact:
                 feedback_session(first=False)
-                interact_count = 0
+                p.interact_count = 0
             batch = buffer.sample(args.batch_size, rngs["replay"])
-            out = agent.update(*batch, update_target=step % args.critic_target_update_frequency == 0)
-        elif step > args.num_seed_steps:
+            out = agent.update(*batch, update_target=p.step % args.critic_target_update_frequency == 0)
+        elif p.step > args.num_seed_steps:
             out = pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"],
-                                  update_target=step % args.critic_target_update_frequency == 0)
+                                  update_target=p.step % args.critic_target_update_frequency == 0)
         for k, v in (out or {}).items():
             metrics[k].append(v)
 
-        next_obs, reward, done = env.step(action)
+        next_obs, reward, p.done = env.step(action)
         sa = torch.as_tensor(np.concatenate([obs, action]), device=device)
         reward_hat = reward_model.predict(sa.unsqueeze(0)).item()
-        episode_reward += reward_hat
-        true_episode_reward += reward
-        pool.add(obs, action, reward, done)
+        p.episode_reward += reward_hat
+        p.true_episode_reward += reward
+        pool.add(obs, action, reward, p.done)
         buffer.add(obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
         obs = next_obs
-        episode_step, step, interact_count = episode_step + 1, step + 1, interact_count + 1
+        p.episode_step, p.step, p.interact_count = p.episode_step + 1, p.step + 1, p.interact_count + 1
         bar.update(1)
 
-        if done:
+        if p.done:
             duration = time.time() - episode_start
-            if step > args.num_seed_steps:
+            if p.step > args.num_seed_steps:
                 row = {k: torch.stack(v).float().mean().item() for k, v in metrics.items()}
-                row.update(step=step, episode=episode, episode_reward=episode_reward,
-                           true_episode_reward=true_episode_reward, total_feedback=total_feedback,
-                           labeled_feedback=labeled_feedback, actor_target_entropy=agent.target_entropy,
-                           duration=duration, sps=episode_step / duration)
-                logger.log("train", row, step)
+                row.update(step=p.step, episode=p.episode, episode_reward=p.episode_reward,
+                           true_episode_reward=p.true_episode_reward, total_feedback=p.total_feedback,
+                           labeled_feedback=p.labeled_feedback, actor_target_entropy=agent.target_entropy,
+                           duration=duration, sps=p.episode_step / duration)
+                logger.log("train", row, p.step)
             metrics.clear()
-            recent_true_returns.append(true_episode_reward)
-            if step // args.eval_frequency > (step - episode_step) // args.eval_frequency:
+            recent_true_returns.append(p.true_episode_reward)
+            if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
                 run_eval()  # at the first episode end at or after each multiple of eval_frequency
-            bar.set_postfix(eval=f"{last_eval:.1f}", feedback=f"{total_feedback}/{args.max_feedback}", refresh=False)
+            bar.set_postfix(eval=f"{p.last_eval:.1f}", feedback=f"{p.total_feedback}/{args.max_feedback}",
+                            refresh=False)
+        if stop or (p.step % args.checkpoint_every == 0 and p.step < args.num_train_steps):
+            save_checkpoint()
+            if stop:
+                logger.close()
+                bar.close()
+                print(f"stopped by {signal.Signals(stop[0]).name} at step {p.step}; checkpoint written to {run_dir}; "
+                      f"run the same command to resume", file=sys.stderr)
+                raise SystemExit(checkpoint.EXIT_PREEMPTED)
 
     bar.close()
-    if last_eval_step != step:
+    if p.last_eval_step != p.step:
         run_eval()  # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
+    save_checkpoint()
     save_torch(run_dir / "model_final.pt", dict(actor=agent.actor.state_dict(), critic=agent.critic.state_dict(),
                                                 critic_target=agent.critic_target.state_dict(),
                                                 log_alpha=agent.log_alpha.detach().cpu(),
                                                 reward_model=reward_model.state_dict()))
     logger.close()
-    summary = dict(step=step, episode=episode, final_eval_return=last_eval, total_feedback=total_feedback,
-                   labeled_feedback=labeled_feedback, sessions=sessions, wall_time=time.time() - start)
+    summary = dict(step=p.step, episode=p.episode, final_eval_return=p.last_eval, total_feedback=p.total_feedback,
+                   labeled_feedback=p.labeled_feedback, sessions=p.sessions, wall_time=time.time() - start)
     write_json(run_dir / DONE, summary)
     print(json.dumps(summary))
     return summary

@@ -200,11 +200,12 @@ def bench_env(env_name: str, reps: int) -> list:
                   rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32), rng.integers(0, 2, 1000))
         big = pu.ReplayBuffer(1_000_000, obs_dim, act_dim, CPU)
         fill_buffer(big, 1_000_000, rng)
+        relabel = statistics.median(timed(lambda: big.relabel(model), 2, 1))
+        big = None  # free the 1M buffer before the next precision
         results[precision].update(
             sampling=statistics.median(timed(session_sampling, reps)),
             reward_epoch=statistics.median(timed(lambda: pu.train_reward_epoch(model, prefs, rng), max(2, reps // 3), 1)),
-            relabel=statistics.median(timed(lambda: big.relabel(model), 2, 1)))
-        del big
+            relabel=relabel)
 
     f, b = results["fp32"], results["bf16"]
     bare = f["bare"]

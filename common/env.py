@@ -45,3 +45,25 @@ class DMCEnv:
         a = (np.clip(action, -1.0, 1.0).astype(np.float64) + 1.0) * self._scale + self._low
         ts = self._env.step(a.astype(np.float32))
         return self._flat(ts.observation), float(ts.reward or 0.0), ts.last()
+
+    def get_state(self) -> dict:
+        """Everything the env's future depends on: MuJoCo's full integration state, the step counter and the
+        task's random state (initial states of later episodes)."""
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        m, d = self._env.physics.model.ptr, self._env.physics.data.ptr
+        physics = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, physics, spec)
+        return dict(physics=physics, step_count=self._env._step_count, reset_next_step=self._env._reset_next_step,
+                    task_random=self._env.task.random.get_state())
+
+    def set_state(self, state: dict) -> None:
+        """Restores get_state(); the forward pass recomputes derived quantities, so stepping continues bit-exactly."""
+        import mujoco
+
+        m, d = self._env.physics.model.ptr, self._env.physics.data.ptr
+        mujoco.mj_setState(m, d, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        self._env._step_count, self._env._reset_next_step = state["step_count"], state["reset_next_step"]
+        self._env.task.random.set_state(state["task_random"])

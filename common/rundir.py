@@ -4,6 +4,8 @@ import os
 import shutil
 from pathlib import Path
 
+from common import checkpoint
+
 DONE = "DONE"  # marker file a finished run writes last (JSON with its final metrics)
 
 
@@ -22,19 +24,43 @@ def check_writable(path: Path) -> None:
         raise ValueError(f"cannot create output directory {path}: {probe} is not writable")
 
 
-def check_run_dir(path: Path, overwrite: bool) -> None:
-    """Raises ValueError if `path` holds a run (finished or not) and --overwrite was not given."""
+IGNORED_FLAGS = ("resume", "overwrite", "checkpoint_every")  # flags that may change between a run and its resume
+
+
+def config_differences(path: Path, args: dict) -> list:
+    """Flags whose value differs from the run recorded in path/config.json (all of them if it is unreadable)."""
+    try:
+        saved = json.loads((path / "config.json").read_text())
+    except (OSError, ValueError):
+        return ["config.json missing or unreadable"]
+    return sorted(k for k, v in args.items() if k not in IGNORED_FLAGS and saved.get(k, object()) != v)
+
+
+def plan_run_dir(path: Path, overwrite: bool, resume: str, args: dict) -> str:
+    """What to do with the run directory: 'fresh' (empty or --overwrite), 'resume' (a checkpoint of the same
+    run), 'restart' (the same run died before its first checkpoint), 'finished' (DONE: nothing to do).
+    Raises ValueError rather than touching another run."""
     check_writable(path)
     if path.exists() and not path.is_dir():
         raise ValueError(f"run directory {path} exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        state = "a finished run" if (path / DONE).exists() else "an unfinished run"
+    if not path.is_dir() or not any(path.iterdir()) or overwrite:
+        return "fresh"
+    finished = (path / DONE).exists()
+    if resume == "never":
+        state = "a finished run" if finished else "an unfinished run"
         raise ValueError(f"run directory {path} already holds {state}; pass --overwrite to replace it")
+    differs = config_differences(path, args)
+    if differs:
+        raise ValueError(f"run directory {path} holds a run with other flags ({', '.join(differs[:5])}); "
+                         f"pass --tag to keep both or --overwrite to replace it")
+    if finished:
+        return "finished"
+    return "resume" if checkpoint.exists(path) else "restart"
 
 
-def create_run_dir(path: Path, overwrite: bool) -> None:
-    """Empties (with overwrite) and creates the run directory; call check_run_dir first."""
-    if overwrite and path.is_dir():
+def create_run_dir(path: Path, clear: bool) -> None:
+    """Creates the run directory, first emptying it when `clear` (--overwrite, or a restart)."""
+    if clear and path.is_dir():
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
 

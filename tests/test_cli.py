@@ -84,14 +84,13 @@ def test_unwritable_output_dirs(tmp_path, capsys):
     assert blocker.read_text() == "not a directory"
 
 
-def test_cli_exit_code_and_existing_runs_are_never_overwritten(tmp_path):
+def test_cli_exit_code_and_foreign_directories_are_never_overwritten(tmp_path):
     run_dir = tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed1"
     run_dir.mkdir(parents=True)
-    (run_dir / "DONE").write_text("{}")
-    (run_dir / "eval.csv").write_text("precious")
+    (run_dir / "eval.csv").write_text("precious")  # not a run of ours: no config.json
     proc = run_script("pebble_uniform.py", *SMALL_FLAGS, "--output-dir", str(tmp_path), check=False)
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines()[-1].endswith("holds a finished run; pass --overwrite to replace it")
+    assert "holds a run with other flags (config.json missing or unreadable)" in proc.stderr.strip().splitlines()[-1]
     assert (run_dir / "eval.csv").read_text() == "precious"
 
 

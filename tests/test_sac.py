@@ -82,7 +82,6 @@ def test_update_steps_every_network_and_soft_updates_the_target_only_when_asked(
     assert any(not torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters()))
     assert agent.log_alpha.item() != alpha0
     assert set(out) == {"critic_loss", "actor_loss", "alpha_loss", "alpha_value", "actor_entropy", "batch_reward"}
-    online = [p.clone() for p in agent.critic.parameters()]
     before = [p.clone() for p in agent.critic_target.parameters()]
     tau = args.critic_tau
     agent.update(*batch(seed=1), update_target=True)

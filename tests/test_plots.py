@@ -1,0 +1,173 @@
+"""plots/compare.py: the plotted data, the table and the figures, against hand computations."""
+import csv
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "plots"))
+import compare  # noqa: E402
+
+
+def make_run(root, env, variant, budget, seed, steps, returns, feedback=None, config=True):
+    d = root / env / variant / f"feedback{budget}" / f"seed{seed}"
+    d.mkdir(parents=True)
+    feedback = feedback if feedback is not None else [min(budget, s // 10) for s in steps]
+    with open(d / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "episode", "episode_reward", "total_feedback", "labeled_feedback", "wall_time"])
+        for s, r, fb in zip(steps, returns, feedback):
+            w.writerow([s, s // 1000, r, fb, fb, 1.0])
+    if config:
+        (d / "config.json").write_text(json.dumps(dict(env=env, variant=variant, max_feedback=budget, seed=seed)))
+    return d
+
+
+def runs_of(root):
+    return compare.discover([str(root)])[0]
+
+
+def test_mean_and_bands_are_the_hand_computed_values(tmp_path):
+    for seed in (1, 2, 3):  # returns seed * (1, 2, 3, 4)
+        make_run(tmp_path, "walker_walk", "pebble_uniform", 100, seed, [0, 10, 20, 30], [seed * k for k in (1, 2, 3, 4)])
+    runs = runs_of(tmp_path)
+    grid = compare.common_grid(runs, "step")
+    np.testing.assert_array_equal(grid, [0, 10, 20, 30])
+    c = compare.curve(runs, grid, "step", "std")
+    np.testing.assert_allclose(c.mean, [2, 4, 6, 8])
+    np.testing.assert_allclose(c.hi - c.mean, [1, 2, 3, 4])  # sample std of (1, 2, 3) * k is k
+    c = compare.curve(runs, grid, "step", "sem")
+    np.testing.assert_allclose(c.hi - c.mean, np.array([1, 2, 3, 4]) / math.sqrt(3))
+    c = compare.curve(runs, grid, "step", "ci95")
+    assert np.all(c.lo <= c.mean) and np.all(c.mean <= c.hi) and np.all(c.lo >= [1, 2, 3, 4]) and np.all(c.hi <= [3, 6, 9, 12])
+    assert c.n.tolist() == [3, 3, 3, 3]
+
+
+def test_a_line_stops_where_too_few_seeds_remain(tmp_path):
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10, 20, 30], [1, 2, 3, 4])
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 2, [0, 10, 20, 30], [3, 4, 5, 6])
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 3, [0, 10], [5, 6])  # stopped early
+    runs = runs_of(tmp_path)
+    grid = compare.common_grid(runs, "step")
+    c3 = compare.curve(runs, grid, "step", "std", min_seeds=3)
+    assert c3.x.tolist() == [0, 10] and c3.mean.tolist() == [3, 4]
+    c2 = compare.curve(runs, grid, "step", "std", min_seeds=2)
+    assert c2.x.tolist() == [0, 10, 20, 30] and c2.n.tolist() == [3, 3, 2, 2] and c2.mean.tolist() == [3, 4, 4, 5]
+
+
+def test_mismatched_step_grids_are_interpolated_not_extrapolated(tmp_path):
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10, 20], [0, 10, 20])
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 2, [0, 5, 15, 20, 25], [0, 0, 10, 30, 40])
+    runs = runs_of(tmp_path)
+    grid = compare.common_grid(runs, "step")  # most common spacing: 5 or 10 -> median of gaps (10, 10, 5, 10, 5, 5) = 7.5
+    y = compare.interpolate(runs, np.array([0.0, 10.0, 20.0, 25.0]), "step")
+    np.testing.assert_allclose(y[0], [0, 10, 20, np.nan])
+    np.testing.assert_allclose(y[1], [0, 5, 30, 40])
+    assert grid[0] == 0 and grid[-1] <= 25
+
+
+def test_feedback_axis_keeps_the_last_evaluation_at_each_label_count(tmp_path):
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 20, 1, [0, 10, 20, 30, 40, 50], [1, 2, 3, 4, 5, 6],
+             feedback=[0, 10, 10, 20, 20, 20])
+    x, y = compare.points(runs_of(tmp_path)[0], "feedback")
+    assert x.tolist() == [0, 10, 20] and y.tolist() == [1, 3, 6]
+
+
+def test_iqm_and_its_bootstrap_interval():
+    assert compare.iqm([1, 2, 3, 4, 100]) == 3.0  # the middle three of five
+    assert compare.iqm([1, 2, 3, 4, 5, 6, 7, 80]) == 4.5  # cut two from each end
+    assert compare.iqm([5.0]) == 5.0
+    assert compare.bootstrap_ci(np.full(6, 7.0), compare.iqm) == (7.0, 7.0)
+    scores = np.random.default_rng(0).normal(100, 10, size=10)
+    lo, hi = compare.bootstrap_ci(scores, compare.iqm)
+    assert lo < compare.iqm(scores) < hi and hi - lo < 20
+    assert (lo, hi) == compare.bootstrap_ci(scores, compare.iqm)  # seeded: reproducible
+
+
+def test_results_table_matches_hand_computation(tmp_path):
+    steps = [0, 10, 20, 30]
+    make_run(tmp_path, "quadruped_walk", "pebble_uniform", 500, 1, steps, [0, 50, 100, 100])
+    make_run(tmp_path, "quadruped_walk", "pebble_uniform", 500, 2, steps, [0, 50, 100, 100])
+    make_run(tmp_path, "quadruped_walk", "pebble_extreme_disagreement", 500, 1, steps, [0, 80, 94.18, 94.18])
+    groups = {}
+    for r in runs_of(tmp_path):
+        groups.setdefault((r.env, r.variant, r.budget), []).append(r)
+    rows = {r["variant"]: r for r in compare.summarise(groups, last_k=2, threshold=60, baseline="pebble_uniform")}
+    base, ext = rows["pebble_uniform"], rows["pebble_extreme_disagreement"]
+    assert base["seeds"] == 2 and base["final_mean"] == 100 and base["final_std"] == 0 and base["max_return"] == 100
+    assert base["auc"] == pytest.approx((0 + 50) / 2 * 10 / 30 + (50 + 100) / 2 * 10 / 30 + 100 * 10 / 30)
+    assert base["steps_to_threshold"] == 20 and ext["steps_to_threshold"] == 10
+    assert ext["max_vs_baseline_pct"] == pytest.approx(-5.82) and ext["final_vs_baseline_pct"] == pytest.approx(-5.82)
+    assert base["iqm"] == 100 and base["final_vs_baseline_pct"] == 0
+
+
+def pixels(png):
+    import matplotlib.image
+
+    return matplotlib.image.imread(png)
+
+
+def test_figures_are_written_readable_and_not_blank(tmp_path, capsys):
+    for variant in ("pebble_uniform", "pebble_minmax_kmeans"):
+        for seed in (1, 2):
+            make_run(tmp_path / "runs", "walker_walk", variant, 100, seed, [0, 10000, 20000],
+                     [0, 300 + 50 * seed, 600 + (variant == "pebble_minmax_kmeans") * 100])
+    ref = tmp_path / "ref.csv"
+    ref.write_text("env,label,step,return\nwalker_walk,published SAC,0,0\nwalker_walk,published SAC,20000,900\n")
+    out = tmp_path / "fig"
+    assert compare.main([str(tmp_path / "runs"), "--out", str(out), "--per-seed", "--svg", "--reference", str(ref),
+                         "--last-k", "1"]) == 0
+    for name in ("walker_walk_curves", "walker_walk_per_seed"):
+        for ext in ("png", "pdf", "svg"):
+            assert (out / f"{name}.{ext}").stat().st_size > 1000
+    img = pixels(out / "walker_walk_curves.png")
+    assert img.shape[:2] == (825, 1200)  # 8 x 5.5 inches at 150 dpi
+    assert img[..., :3].std() > 0.05  # not blank
+    table = (out / "results.md").read_text()
+    assert "pebble_minmax_kmeans | 100 | 2 | 700.0 +- 0.0 | 700.0 |" in table and "+16.67%" in table  # 700 vs 600
+    assert len(list(csv.DictReader(open(out / "results.csv")))) == 2
+
+
+def test_a_real_small_run_renders_end_to_end(small_runs, tmp_path):
+    out = tmp_path / "fig"
+    assert compare.main([str(small_runs[0]), "--out", str(out), "--x", "feedback"]) == 0
+    img = pixels(out / "walker_walk_curves_feedback.png")
+    assert img[..., :3].std() > 0.05
+    assert "pebble_uniform | 30 | 1 |" in (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize("case,message", [
+    ("empty", "no eval.csv found"),
+    ("no rows", "no usable run"),
+    ("missing columns", "no usable run"),
+    ("bad reference", "lacks columns"),
+])
+def test_bad_input_is_a_one_line_error(tmp_path, capsys, case, message):
+    root = tmp_path / "runs"
+    root.mkdir()
+    argv = [str(root), "--out", str(tmp_path / "fig")]
+    if case == "no rows":
+        make_run(root, "walker_walk", "pebble_uniform", 100, 1, [], [])
+    elif case == "missing columns":
+        d = make_run(root, "walker_walk", "pebble_uniform", 100, 1, [0], [1])
+        (d / "eval.csv").write_text("step,return\n0,1\n")
+    elif case == "bad reference":
+        make_run(root, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
+        (tmp_path / "ref.csv").write_text("step,value\n0,1\n")
+        argv += ["--reference", str(tmp_path / "ref.csv")]
+    assert compare.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("compare.py: error:") and message in err[-1]
+    if case in ("no rows", "missing columns"):
+        assert err[0].startswith("skipped ") and ("no evaluation rows" in err[0] or "lacks columns" in err[0])
+
+
+def test_partial_sweeps_plot_what_is_there_and_say_what_was_skipped(tmp_path, capsys):
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
+    make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 2, [], [])  # just started
+    assert compare.main([str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
+    assert "skipped" in capsys.readouterr().err and (tmp_path / "fig" / "walker_walk_curves.png").exists()

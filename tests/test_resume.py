@@ -1,0 +1,113 @@
+"""Never lose a run: killed at arbitrary points and resumed, a run ends exactly as if never stopped."""
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import torch
+
+from common.checkpoint import EXIT_PREEMPTED
+from conftest import ROOT, SMALL_FLAGS, read_csv, run_script
+from test_end_to_end import strip_timing
+
+RUN = ("walker_walk", "pebble_uniform", "feedback30", "seed7")
+
+
+def command(out):
+    return [sys.executable, str(ROOT / "pebble_uniform.py"), "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS,
+            "--checkpoint-every", "400", "--output-dir", str(out)]
+
+
+def interrupt(out, sig, after):
+    """Starts the run, sends `sig` after `after` seconds; returns the exit status and stderr."""
+    proc = subprocess.Popen(command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(after)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=300)
+    return proc.returncode, err
+
+
+def assert_same_run(a, b):
+    for name in ("train.csv", "eval.csv", "sessions.csv"):
+        assert strip_timing(read_csv(a / name)) == strip_timing(read_csv(b / name)), name
+    wa, wb = (torch.load(d / "model_final.pt") for d in (a, b))
+    for part in ("actor", "critic", "critic_target", "reward_model"):
+        assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
+    assert json.loads((a / "DONE").read_text())["total_feedback"] == json.loads((b / "DONE").read_text())["total_feedback"]
+
+
+def test_killed_and_resumed_runs_end_identical_to_the_uninterrupted_run(tmp_path, small_runs):
+    run = tmp_path.joinpath(*RUN)
+    statuses = []
+    for sig, after in ((signal.SIGTERM, 6.0), (signal.SIGKILL, 6.5), (signal.SIGTERM, 7.0), (signal.SIGKILL, 4.0)):
+        if (run / "DONE").exists():
+            break
+        status, err = interrupt(tmp_path, sig, after)
+        statuses.append(status)
+        if sig == signal.SIGTERM and status != 0:
+            assert status == EXIT_PREEMPTED and "checkpoint written" in err, err[-2000:]
+    assert EXIT_PREEMPTED in statuses and -signal.SIGKILL in statuses
+    proc = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "resuming" in proc.stderr and (run / "DONE").exists()
+    assert_same_run(run, small_runs[0])
+    # tensorboard holds one value per step after the resumes (purged and re-emitted, not duplicated)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("eval/episode_reward")]
+    assert steps == [1000, 2000, 3000]
+
+
+def test_a_corrupt_checkpoint_is_named_and_the_previous_one_is_used(tmp_path, small_runs):
+    run = tmp_path.joinpath(*RUN)
+    status, _ = interrupt(tmp_path, signal.SIGTERM, 9.0)
+    assert status == EXIT_PREEMPTED and (run / "checkpoint.prev.pt").exists()
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 3])  # truncated
+    proc = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"checkpoint {run / 'checkpoint.pt'} is unreadable" in proc.stderr
+    assert_same_run(run, small_runs[0])
+
+
+def test_finished_runs_are_left_alone(small_runs, tmp_path):
+    out = small_runs[0].parents[3]
+    before = (small_runs[0] / "eval.csv").read_text()
+    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out))
+    assert "holds a finished run (DONE); nothing to do" in proc.stderr
+    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out),
+                      "--resume", "never", check=False)
+    assert proc.returncode == 2 and "already holds a finished run" in proc.stderr
+    assert (small_runs[0] / "eval.csv").read_text() == before
+
+
+def test_a_run_with_other_flags_is_never_resumed_into(small_runs):
+    out = small_runs[0].parents[3]
+    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out),
+                      "--teacher-beta", "2", check=False)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1 and "holds a run with other flags (teacher_beta)" in err[0]
+
+
+def test_sac_true_reward_resumes_exactly_too(tmp_path):
+    flags = list(SMALL_FLAGS)
+    for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):
+        i = flags.index(flag)
+        del flags[i:i + 2]
+    cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--seed", "3", *flags, "--checkpoint-every", "300"]
+    subprocess.run([*cmd, "--output-dir", str(tmp_path / "a")], cwd=ROOT, check=True, capture_output=True)
+    proc = subprocess.Popen([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(7)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=300) == EXIT_PREEMPTED
+    resumed = subprocess.run([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, capture_output=True, text=True)
+    assert resumed.returncode == 0 and "resuming" in resumed.stderr, resumed.stderr[-2000:]
+    a, b = (tmp_path / x / "walker_walk" / "sac_true_reward" / "feedback0" / "seed3" for x in "ab")
+    for name in ("train.csv", "eval.csv"):
+        assert strip_timing(read_csv(a / name)) == strip_timing(read_csv(b / name)), name
+    wa, wb = (torch.load(d / "model_final.pt") for d in (a, b))
+    assert all(torch.equal(wa["actor"][k], wb["actor"][k]) for k in wa["actor"])

@@ -1,0 +1,148 @@
+"""Launching many runs: the cell table, scripts/run_seeds.sh, and a real Slurm array with a pre-emption."""
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, SMALL_FLAGS, read_csv
+from test_resume import assert_same_run
+
+sys.path.insert(0, str(ROOT / "scripts"))
+import sweep  # noqa: E402
+
+ENV = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", PYTHON=sys.executable)
+
+
+def test_cells_commands_and_run_directories():
+    cells = sweep.cells(["walker_walk", "quadruped_walk"], ["uniform", "sac_true_reward"], [500, 1000], [1, 2])
+    assert len(cells) == 2 * (2 * 2 + 2)  # sac_true_reward: one cell per env and seed, whatever the budgets
+    cell = sweep.Cell("quadruped_walk", "minmax_kmeans", 500, 3)
+    assert sweep.command(cell, "out", ["--tag", "bf16"]) == [
+        "python", "pebble_minmax_kmeans.py", "--env", "quadruped_walk", "--seed", "3", "--output-dir", "out",
+        "--max-feedback", "500", "--tag", "bf16"]
+    assert sweep.run_dir(cell, "out", ["--tag", "bf16"]) == Path("out/quadruped_walk/pebble_minmax_kmeans_bf16/feedback500/seed3")
+    sac = sweep.Cell("walker_walk", "sac_true_reward", 0, 1)
+    assert "--max-feedback" not in sweep.command(sac, "out") and sweep.run_dir(sac, "out").parts[-2] == "feedback0"
+
+
+def test_unknown_variants_are_refused():
+    proc = subprocess.run([sys.executable, "scripts/sweep.py", "list", "--variants", "kmeans"], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown variants ['kmeans']" in proc.stderr
+
+
+def run_seeds(*args):
+    return subprocess.run(["bash", "scripts/run_seeds.sh", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=ENV, timeout=600)
+
+
+def test_run_seeds_skips_finished_cells_and_runs_the_rest_in_parallel(tmp_path, small_runs):
+    done = tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
+    shutil.copytree(small_runs[0], done)
+    args = ["--output-dir", str(tmp_path), "--seeds", "7", "8", "9", "--budgets", "30", "--", *SMALL_FLAGS]
+    dry = run_seeds("--dry-run", *args)
+    assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 2 and "--seed 7 " not in dry.stdout
+    assert not (tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed8").exists()
+    proc = run_seeds("--jobs", "2", *args)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.stdout.count("start:") == 2 and proc.stdout.count("exit 0:") == 2
+    for seed in (8, 9):
+        assert (tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / f"seed{seed}" / "DONE").exists()
+        assert (tmp_path / "logs" / f"walker_walk_uniform_feedback30_seed{seed}.log").exists()
+    again = run_seeds("--jobs", "2", *args)
+    assert again.returncode == 0 and "every cell is finished" in again.stdout
+
+
+SLURM_CONF = """ClusterName=cleanpebble-test
+SlurmctldHost=localhost
+SlurmUser=root
+SlurmdUser=root
+AuthType=auth/munge
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+JobAcctGatherType=jobacct_gather/none
+SelectType=select/cons_tres
+SelectTypeParameters=CR_Core
+SlurmctldPidFile={d}/slurmctld.pid
+SlurmdPidFile={d}/slurmd.pid
+SlurmdSpoolDir={d}/spool
+StateSaveLocation={d}/state
+SlurmctldLogFile={d}/slurmctld.log
+SlurmdLogFile={d}/slurmd.log
+ReturnToService=2
+MpiDefault=none
+NodeName=localhost CPUs={cpus} RealMemory=4000 State=UNKNOWN
+PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP
+"""
+
+
+@pytest.fixture
+def slurm(tmp_path):
+    """A single-node Slurm cluster on this machine (Debian's slurmctld, slurmd, munge; installed by .ci/run)."""
+    if not all(shutil.which(b) for b in ("slurmctld", "slurmd", "munged", "sbatch")) or os.geteuid() != 0:
+        pytest.skip("needs root and Debian's slurmctld, slurmd, slurm-client and munge (.ci/run installs them)")
+    d = tmp_path / "slurm"
+    (d / "spool").mkdir(parents=True)
+    (d / "state").mkdir()
+    conf = d / "slurm.conf"
+    conf.write_text(SLURM_CONF.format(d=d, cpus=os.cpu_count()))
+    env = dict(ENV, SLURM_CONF=str(conf))
+    Path("/run/munge").mkdir(exist_ok=True)
+    if subprocess.run(["pgrep", "-x", "munged"], capture_output=True).returncode != 0:
+        subprocess.run(["munged", "--force"], check=True)
+    subprocess.run(["slurmctld", "-i"], env=env, check=True)
+    subprocess.run(["slurmd"], env=env, check=True)
+    try:
+        for _ in range(60):
+            if "idle" in subprocess.run(["sinfo", "-h", "-o", "%T"], env=env, capture_output=True, text=True).stdout:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("the test Slurm node never became idle:\n" + (d / "slurmctld.log").read_text()[-2000:])
+        yield env
+    finally:
+        subprocess.run(["scancel", "-u", "root"], env=env, capture_output=True)
+        for pid_file in ("slurmd.pid", "slurmctld.pid"):
+            if (d / pid_file).exists():
+                os.kill(int((d / pid_file).read_text()), signal.SIGTERM)
+
+
+def squeue(env, job, fmt="%i %T"):
+    out = subprocess.run(["squeue", "-h", "-r", "-j", job, "-o", fmt], env=env, capture_output=True, text=True).stdout
+    return dict(line.split() for line in out.splitlines())
+
+
+def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs):
+    out = tmp_path / "runs"
+    script = tmp_path / "sweep.sbatch"
+    gen = subprocess.run([sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30",
+                          "--output-dir", str(out), "--cpus", str(os.cpu_count()), "--mem", "1G", "--time", "10:00", "--",
+                          *SMALL_FLAGS, "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
+    script.write_text(gen.stdout)
+    (out / "logs").mkdir(parents=True)
+    job = subprocess.run(["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
+    deadline = time.time() + 300
+    while not (first / "checkpoint.pt").exists():  # task 0 is running and has checkpointed: pre-empt it
+        assert time.time() < deadline, "task 0 never checkpointed"
+        time.sleep(0.5)
+    subprocess.run(["scancel", "--signal=USR1", f"{job}_0"], env=slurm, check=True)
+    requeued = False
+    while squeue(slurm, job):
+        assert time.time() < deadline, f"the array did not finish: {squeue(slurm, job)}"
+        state = squeue(slurm, job, "%i %r").get(f"{job}_0")
+        if state == "BeginTime":  # Slurm holds a requeued job about two minutes; release it now
+            requeued = True
+            subprocess.run(["scontrol", "update", f"JobId={job}_0", "StartTime=now"], env=slurm, check=True)
+        time.sleep(1)
+    log0 = (out / "logs" / f"slurm_{job}_0.out").read_text()
+    assert requeued and "stopped by SIGUSR1" in log0 and "restart 1" in log0 and "resuming" in log0, log0[-3000:]
+    assert_same_run(first, small_runs[0])  # pre-empted through Slurm and resumed: nothing lost, nothing changed
+    second = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed8"
+    assert (second / "DONE").exists() and [int(r["step"]) for r in read_csv(second / "eval.csv")] == [1000, 2000, 3000]
