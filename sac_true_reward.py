@@ -100,6 +100,9 @@ class Args:
     """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
     checkpoint_every: int = 20000
     """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
+    snapshot_every: int = 0
+    """also save the actor as snapshots/actor_{step}.pt every this many steps (0: never), e.g. for a pool of
+    episodes of mixed quality (benchmarks/feedback_efficiency.py)"""
 
 
 # The SAC part of the dissertation's section 4.1 commands (BPref's scripts); other envs use BPref's yaml defaults.
@@ -127,7 +130,7 @@ def validate(args: Args, episode_length: int) -> None:
                  "checkpoint_every"):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
+    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads", "snapshot_every"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ("actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
@@ -572,6 +575,9 @@ def main(args: Args) -> dict:
             if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
                 run_eval()  # at the first episode end at or after each multiple of eval_frequency
             bar.set_postfix(eval=f"{p.last_eval:.1f}", refresh=False)
+        if args.snapshot_every and p.step % args.snapshot_every == 0:
+            (run_dir / "snapshots").mkdir(exist_ok=True)
+            save_torch(run_dir / "snapshots" / f"actor_{p.step}.pt", agent.actor.state_dict())
         if stop or (p.step % args.checkpoint_every == 0 and p.step < args.num_train_steps):
             save_checkpoint()
             if stop:

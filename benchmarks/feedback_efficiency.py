@@ -1,0 +1,341 @@
+"""Feedback efficiency: how well the reward model learns from the labels each query selector picks.
+
+    python benchmarks/feedback_efficiency.py                 # 2 envs x 6 selectors x budgets 500, 1000 x 5 seeds
+    python benchmarks/feedback_efficiency.py --quick --out bench-out/fe-quick
+    python benchmarks/feedback_efficiency.py --env walker_walk --selectors uniform minmax_kmeans --seeds 5
+
+A cheap, honest proxy for the part of PEBBLE the selectors change. It never trains a policy between
+sessions, so it cannot show how the queries shape exploration, which full runs capture.
+
+Data: a fixed pool of episodes of mixed quality per env, made by the project's own code. sac_true_reward.py
+runs briefly with small networks, saving actor snapshots, and each snapshot, plus a random policy, rolls
+out a few episodes with its stochastic policy. The pool is generated once, cached under --data
+(git-ignored), and its provenance (commands, seeds, snapshot steps, episode returns) is saved beside it.
+
+Protocol, the same for every selector and paired by seed:
+  - ten sessions of reward_batch = budget / 10 queries from the pool;
+  - candidates drawn as the scripts draw them, the first session uniform;
+  - labels from the B-Pref teacher (oracle by default, any teacher by flag);
+  - the reward ensemble trained after each session by the scripts' own train_reward;
+  - the selectors are the scripts' own select_queries: imported, not re-implemented.
+
+After every session it measures, on a fixed held-out set of segment pairs from the pool:
+  - preference accuracy against the true returns;
+  - Spearman and Pearson correlation of predicted against true segment return;
+  - log-loss of the Bradley-Terry prediction;
+  - the diversity of the session's queries (mean pairwise distance in a fixed PCA space of pair features);
+  - the selection time.
+
+Output under --out:
+  - {env}/{selector}_feedback{budget}_seed{seed}.csv;
+  - accuracy.png/.pdf (mean and 95% bootstrap CI over seeds against labels used);
+  - results.md: per selector, the labels needed to reach the accuracy uniform reaches with the largest
+    budget, and the final metrics.
+"""
+import argparse
+import concurrent.futures
+import importlib
+import json
+import multiprocessing
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
+from common.env import DMCEnv  # noqa: E402
+from common.teacher import Teacher  # noqa: E402
+
+SELECTORS = ["uniform", "disagreement", "entropy", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
+CPU = torch.device("cpu")
+FULL = dict(steps=30000, hidden=256, batch=256, snapshots=6, episodes=5, seed_steps=1000, unsup=2000)
+QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_steps=500, unsup=1000)
+
+
+# ---------------------------------------------------------------------------------------------- data
+def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
+    """Runs sac_true_reward.py with snapshots, rolls out every snapshot and a random policy."""
+    sac_out = data_dir / "sac"
+    every = size["steps"] // size["snapshots"]
+    cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--env", env_name, "--seed", str(seed),
+           "--num-seed-steps", str(size["seed_steps"]), "--num-unsup-steps", str(size["unsup"]),
+           "--num-train-steps", str(size["steps"]), "--hidden-dim", str(size["hidden"]), "--batch-size",
+           str(size["batch"]), "--eval-frequency", str(size["steps"]), "--num-eval-episodes", "1",
+           "--snapshot-every", str(every), "--checkpoint-every", str(size["steps"]), "--output-dir", str(sac_out)]
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    run_dir = next(sac_out.glob(f"{env_name}/sac_true_reward/feedback0/seed{seed}"))
+    env = DMCEnv(env_name, seed + 7)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    policies = [("random", None)] + [(p.stem, p) for p in sorted(run_dir.glob("snapshots/actor_*.pt"),
+                                                                key=lambda p: int(p.stem.split("_")[1]))]
+    inputs, rewards, sources = [], [], []
+    for name, path in policies:
+        actor = None
+        if path is not None:
+            actor = base.Actor(env.obs_dim, env.act_dim, size["hidden"], 2)
+            actor.load_state_dict(torch.load(path))
+        for _ in range(size["episodes"]):
+            obs, done, sa, r = env.reset(), False, [], []
+            while not done:
+                if actor is None:
+                    a = rng.uniform(-1, 1, env.act_dim).astype(np.float32)
+                else:
+                    with torch.no_grad():
+                        a = actor.sample(torch.as_tensor(obs).unsqueeze(0))[0][0].numpy()
+                next_obs, reward, done = env.step(a)
+                sa.append(np.concatenate([obs, a]))
+                r.append(reward)
+                obs = next_obs
+            inputs.append(np.array(sa, np.float32))
+            rewards.append(np.array(r, np.float32))
+            sources.append(name)
+    data = dict(inputs=np.stack(inputs), rewards=np.stack(rewards), obs_dim=env.obs_dim, act_dim=env.act_dim)
+    provenance = dict(command=cmd, env=env_name, seed=seed, rollout_env_seed=seed + 7, snapshot_steps=[
+        int(n.split("_")[1]) for n, _ in policies[1:]], episodes_per_policy=size["episodes"], sources=sources,
+        episode_returns=[float(x) for x in data["rewards"].sum(1)])
+    return data, provenance
+
+
+def load_data(env_name: str, data_root: Path, quick: bool) -> dict:
+    d = data_root / ("quick" if quick else "full") / env_name
+    if not (d / "pool.npz").exists():
+        d.mkdir(parents=True, exist_ok=True)
+        print(f"generating the episode pool for {env_name} in {d} (once)", file=sys.stderr)
+        data, provenance = generate(env_name, d, QUICK if quick else FULL)
+        np.savez_compressed(d / "pool.npz", **data)
+        (d / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
+    z = np.load(d / "pool.npz")
+    return dict(inputs=z["inputs"], rewards=z["rewards"], obs_dim=int(z["obs_dim"]), act_dim=int(z["act_dim"]))
+
+
+# ---------------------------------------------------------------------------------------------- protocol
+def fill_pool(module, data: dict):
+    n, horizon = min(100, len(data["inputs"])), data["inputs"].shape[1]
+    pool = module.QueryPool(100, horizon, data["obs_dim"], data["act_dim"])
+    pool.inputs[:n], pool.rewards[:n] = data["inputs"][-n:], data["rewards"][-n:]
+    pool.slot, pool.complete = n, n
+    return pool
+
+
+def test_pairs(data: dict, segment: int, n: int = 1000, seed: int = 12345):
+    """A fixed held-out set of uniformly drawn segment pairs, the same for every selector and seed."""
+    args = base.resolve(base.Args(segment=segment))
+    return base.sample_uniform(fill_pool(base, data), n, args, np.random.default_rng(seed))
+
+
+def pair_features(q) -> np.ndarray:
+    return np.concatenate([q.sa1.reshape(len(q.sa1), -1), q.sa2.reshape(len(q.sa2), -1)], 1).astype(np.float64)
+
+
+class Projection:
+    """A fixed PCA of pair features (fit once on the test pairs) for measuring the diversity of queries."""
+
+    def __init__(self, features: np.ndarray, components: int = 20):
+        self.mean, std = features.mean(0), features.std(0)
+        self.std = np.where(std > 0, std, 1.0)
+        _, _, vt = np.linalg.svd((features - self.mean) / self.std, full_matrices=False)
+        self.basis = vt[:components].T
+
+    def diversity(self, features: np.ndarray) -> float:
+        x = ((features - self.mean) / self.std) @ self.basis
+        d = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1))
+        return float(d.sum() / max(1, len(x) * (len(x) - 1)))
+
+
+def rank(x: np.ndarray) -> np.ndarray:
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x))
+    r[order] = np.arange(len(x))
+    return r
+
+
+def metrics(model, test) -> dict:
+    p1, p2 = model.segment_returns(test.sa1).mean(0), model.segment_returns(test.sa2).mean(0)
+    t1, t2 = test.r1.sum(1).astype(np.float64), test.r2.sum(1).astype(np.float64)
+    decided = t1 != t2
+    y = (t2 > t1)[decided]
+    prob = np.clip(1 / (1 + np.exp(-(p2 - p1)[decided])), 1e-7, 1 - 1e-7)
+    pred, true = np.concatenate([p1, p2]), np.concatenate([t1, t2])
+    return dict(accuracy=float(((p2 > p1)[decided] == y).mean()), pearson=float(np.corrcoef(pred, true)[0, 1]),
+                spearman=float(np.corrcoef(rank(pred), rank(true))[0, 1]),
+                logloss=float(-(y * np.log(prob) + (1 - y) * np.log(1 - prob)).mean()))
+
+
+def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None, projection=None) -> list:
+    """Ten sessions with one selector; one row of metrics per session."""
+    module = importlib.import_module(f"pebble_{selector}")
+    overrides = dict(max_feedback=budget, reward_batch=budget // 10, segment=opts.segment, precision=opts.precision,
+                     teacher_beta=opts.teacher_beta, teacher_gamma=opts.teacher_gamma,
+                     teacher_eps_mistake=opts.teacher_eps_mistake, teacher_eps_skip=opts.teacher_eps_skip,
+                     teacher_eps_equal=opts.teacher_eps_equal)
+    if opts.ensemble != "script":
+        overrides["ensemble"] = opts.ensemble
+    args = module.resolve(module.Args(env=opts.env_name, **overrides))
+    if opts.reward_update:
+        args = module.dataclasses.replace(args, reward_update=opts.reward_update)
+    test = test if test is not None else test_pairs(data, args.segment, opts.test_pairs)
+    projection = projection or Projection(pair_features(test))
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    pool = fill_pool(module, data)
+    dim = data["obs_dim"] + data["act_dim"]
+    model = module.RewardEnsemble(dim, args, CPU)
+    prefs = module.PreferenceBuffer(budget, args.segment, dim, CPU)
+    teacher = Teacher(args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip,
+                      args.teacher_eps_equal)
+    mean_segment_return = float(data["rewards"].sum(1).mean()) * args.segment / data["inputs"].shape[1]
+    rows, total, labeled = [], 0, 0
+    for session in range(10):
+        n = min(args.reward_batch, budget - total)
+        teacher.set_thresholds(mean_segment_return, session == 0, args.bpref_quirks)
+        t = time.perf_counter()
+        if session == 0:
+            queries = module.sample_uniform(pool, n, args, rng)
+        else:
+            queries = module.select_queries(pool, model, n, args, rng)
+        select_time = time.perf_counter() - t
+        kept, labels = teacher.label(queries.r1, queries.r2, rng)
+        prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
+        total, labeled = total + n, labeled + len(labels)
+        train_acc, epochs = module.train_reward(model, prefs, args, rng)
+        rows.append(dict(session=session + 1, labels_used=total, labels_stored=labeled, train_accuracy=train_acc,
+                         epochs=epochs, **metrics(model, test), diversity=projection.diversity(pair_features(queries)),
+                         select_time=select_time))
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- report
+def bootstrap_ci(values: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple:
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), size=(reps, len(values)))].mean(1)
+    return tuple(np.percentile(means, [2.5, 97.5]))
+
+
+def report(results: dict, out: Path, selectors, budgets) -> str:
+    """results[(env, selector, budget)] = list over seeds of row lists. Writes the figure, returns Markdown."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({k[0] for k in results})
+    fig, axes = plt.subplots(len(envs), len(budgets), figsize=(5.5 * len(budgets), 4 * len(envs)), squeeze=False)
+    colours = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#8c564b", "#2ca02c", "#d62728")))
+    lines = []
+    for i, env in enumerate(envs):
+        top = max(budgets)
+        ref = results.get((env, "uniform", top))
+        target = float(np.mean([rows[-1]["accuracy"] for rows in ref])) if ref else float("nan")
+        lines += [f"### {env}", "", f"Target: uniform's mean accuracy with {top} labels = {target:.3f}.", "",
+                  "| selector | budget | seeds | labels to reach target | final accuracy [95% CI] | Spearman | "
+                  "Pearson | log-loss | diversity | select time |", "|" + "---|" * 10]
+        for j, budget in enumerate(budgets):
+            ax = axes[i, j]
+            for selector in selectors:
+                seeds = results.get((env, selector, budget))
+                if not seeds:
+                    continue
+                x = np.array([r["labels_used"] for r in seeds[0]])
+                acc = np.array([[r["accuracy"] for r in rows] for rows in seeds])
+                ci = np.array([bootstrap_ci(acc[:, k]) for k in range(acc.shape[1])])
+                ax.plot(x, acc.mean(0), color=colours.get(selector), label=f"{selector} ({len(seeds)} seeds)")
+                ax.fill_between(x, ci[:, 0], ci[:, 1], color=colours.get(selector), alpha=0.15, linewidth=0)
+                mean = acc.mean(0)
+                reached = np.flatnonzero(mean >= target)
+                final = acc[:, -1]
+                lo, hi = bootstrap_ci(final)
+                col = lambda key: np.mean([rows[-1][key] for rows in seeds])
+                lines.append(f"| {selector} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
+                             f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {col('spearman'):.3f} | {col('pearson'):.3f} | "
+                             f"{col('logloss'):.3f} | {np.mean([[r['diversity'] for r in rows[1:]] for rows in seeds]):.1f} | "
+                             f"{np.mean([[r['select_time'] for r in rows[1:]] for rows in seeds]):.2f} s |")
+            ax.set_title(f"{env}, budget {budget}")
+            ax.set_xlabel("labels used")
+            ax.set_ylabel("held-out preference accuracy")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="lower right")
+        lines.append("")
+    fig.tight_layout()
+    for ext in ("png", "pdf"):
+        fig.savefig(out / f"accuracy.{ext}", dpi=130)
+    plt.close(fig)
+    return "\n".join(lines)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke test: walker only, a small pool, budget 100, 2 seeds, 25-step segments, 300 test "
+                        "pairs, at most 10 reward epochs per session")
+    p.add_argument("--out", type=Path, default=Path("bench-out/feedback_efficiency"))
+    p.add_argument("--data", type=Path, default=ROOT / ".cache" / "feedback_efficiency")
+    p.add_argument("--env", nargs="+", default=None, help="envs (default walker_walk quadruped_walk)")
+    p.add_argument("--selectors", nargs="+", default=SELECTORS, choices=SELECTORS)
+    p.add_argument("--budgets", nargs="+", type=int, default=None, help="default 500 1000 (quick: 100)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 5, quick: 2)")
+    p.add_argument("--segment", type=int, default=None, help="segment length (default 50; --quick: 25)")
+    p.add_argument("--test-pairs", type=int, default=None, help="held-out pairs (default 1000; --quick: 300)")
+    p.add_argument("--ensemble", choices=["pebble", "diverse", "script"], default="pebble",
+                   help="one ensemble for every selector (default) or each script's own default")
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
+    p.add_argument("--reward-update", type=int, default=0,
+                   help="override the reward-training epochs cap (0: the scripts' 50; --quick: 10)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes, one torch thread each")
+    for name, default in (("beta", -1.0), ("gamma", 1.0), ("eps-mistake", 0.0), ("eps-skip", 0.0), ("eps-equal", 0.0)):
+        p.add_argument(f"--teacher-{name}", type=float, default=default)
+    opts = p.parse_args(argv)
+    opts.env = opts.env or (["walker_walk"] if opts.quick else ["walker_walk", "quadruped_walk"])
+    opts.budgets = opts.budgets or ([100] if opts.quick else [500, 1000])
+    opts.seeds = opts.seeds or (2 if opts.quick else 5)
+    opts.reward_update = opts.reward_update or (10 if opts.quick else 0)
+    opts.segment = opts.segment or (25 if opts.quick else 50)
+    opts.test_pairs = opts.test_pairs or (300 if opts.quick else 1000)
+    opts.env_name = opts.env[0]
+    if any(b < 10 or b % 10 for b in opts.budgets):
+        p.error("budgets must be positive multiples of 10 (ten sessions)")
+    return opts
+
+
+def run_cell(task: tuple) -> tuple:
+    """One protocol run in a worker process (one torch thread: workers never fight over cores)."""
+    torch.set_num_threads(1)
+    env, selector, budget, seed, data, opts = task
+    opts.env_name = env
+    test = test_pairs(data, opts.segment, opts.test_pairs)
+    t = time.time()
+    return task[:4], protocol(selector, data, budget, seed, opts, test, Projection(pair_features(test))), time.time() - t
+
+
+def main(argv=None) -> int:
+    opts = parse_args(argv)
+    opts.out.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    data = {env: load_data(env, opts.data, opts.quick) for env in opts.env}
+    tasks = [(env, selector, budget, seed, data[env], opts) for env in opts.env for budget in opts.budgets
+             for selector in opts.selectors for seed in range(opts.seeds)]
+    results = {}
+    with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for (env, selector, budget, seed), rows, seconds in pool.map(run_cell, tasks):
+            results.setdefault((env, selector, budget), []).append(rows)
+            (opts.out / env).mkdir(exist_ok=True)
+            path = opts.out / env / f"{selector}_feedback{budget}_seed{seed}.csv"
+            path.write_text(",".join(rows[0]) + "\n" + "\n".join(",".join(str(v) for v in r.values()) for r in rows)
+                            + "\n")
+            print(f"{env} {selector} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
+                  f"({time.time() - start:.0f} s so far)", file=sys.stderr)
+    text = report(results, opts.out, opts.selectors, opts.budgets)
+    (opts.out / "results.md").write_text(text + "\n")
+    print(text)
+    print(f"total {time.time() - start:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
