@@ -39,18 +39,20 @@ def assert_same_run(a, b):
 
 def test_killed_and_resumed_runs_end_identical_to_the_uninterrupted_run(tmp_path, small_runs):
     run = tmp_path.joinpath(*RUN)
-    statuses = []
-    for sig, after in ((signal.SIGTERM, 6.0), (signal.SIGKILL, 6.5), (signal.SIGTERM, 7.0), (signal.SIGKILL, 4.0)):
-        if (run / "DONE").exists():
+    statuses, resumed = [], 0
+    for sig, after in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.5), (signal.SIGTERM, 5.0), (signal.SIGKILL, 4.5)):
+        if (run / "DONE").exists():  # a fast machine may finish during the later attempts
             break
         status, err = interrupt(tmp_path, sig, after)
         statuses.append(status)
+        resumed += "resuming" in err
         if sig == signal.SIGTERM and status != 0:
             assert status == EXIT_PREEMPTED and "checkpoint written" in err, err[-2000:]
-    assert EXIT_PREEMPTED in statuses and -signal.SIGKILL in statuses
+    assert statuses[:2] == [EXIT_PREEMPTED, -signal.SIGKILL], statuses
     proc = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "resuming" in proc.stderr and (run / "DONE").exists()
+    resumed += "resuming" in proc.stderr
+    assert resumed >= 1 and (run / "DONE").exists()
     assert_same_run(run, small_runs[0])
     # tensorboard holds one value per step after the resumes (purged and re-emitted, not duplicated)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
