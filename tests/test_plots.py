@@ -63,11 +63,11 @@ def test_mismatched_step_grids_are_interpolated_not_extrapolated(tmp_path):
     make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10, 20], [0, 10, 20])
     make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 2, [0, 5, 15, 20, 25], [0, 0, 10, 30, 40])
     runs = runs_of(tmp_path)
-    grid = compare.common_grid(runs, "step")  # most common spacing: 5 or 10 -> median of gaps (10, 10, 5, 10, 5, 5) = 7.5
+    grid = compare.common_grid(runs, "step")  # spacing: the median of the gaps (10, 10, 5, 10, 5, 5) = 7.5
     y = compare.interpolate(runs, np.array([0.0, 10.0, 20.0, 25.0]), "step")
     np.testing.assert_allclose(y[0], [0, 10, 20, np.nan])
     np.testing.assert_allclose(y[1], [0, 5, 30, 40])
-    assert grid[0] == 0 and grid[-1] <= 25
+    np.testing.assert_allclose(grid, [0, 7.5, 15, 22.5])  # from the first to the last step, never beyond
 
 
 def test_feedback_axis_keeps_the_last_evaluation_at_each_label_count(tmp_path):
