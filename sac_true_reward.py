@@ -101,8 +101,8 @@ class Args:
     checkpoint_every: int = 20000
     """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
     snapshot_every: int = 0
-    """also save the actor as snapshots/actor_{step}.pt every this many steps (0: never), e.g. for a pool of
-    episodes of mixed quality (benchmarks/feedback_efficiency.py)"""
+    """also save the actor as snapshots/actor_{step}.pt every this many steps and at the end of pre-training
+    (0: never), e.g. for a pool of episodes of mixed quality (benchmarks/feedback_efficiency.py)"""
 
 
 # The SAC part of the dissertation's section 4.1 commands (BPref's scripts); other envs use BPref's yaml defaults.
@@ -575,7 +575,7 @@ def main(args: Args) -> dict:
             if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
                 run_eval()  # at the first episode end at or after each multiple of eval_frequency
             bar.set_postfix(eval=f"{p.last_eval:.1f}", refresh=False)
-        if args.snapshot_every and p.step % args.snapshot_every == 0:
+        if args.snapshot_every and (p.step % args.snapshot_every == 0 or p.step == reset_step):
             (run_dir / "snapshots").mkdir(exist_ok=True)
             save_torch(run_dir / "snapshots" / f"actor_{p.step}.pt", agent.actor.state_dict())
         if stop or (p.step % args.checkpoint_every == 0 and p.step < args.num_train_steps):

@@ -51,6 +51,7 @@ import torch  # noqa: E402
 import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
 from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
+from plots.compare import bootstrap_ci  # noqa: E402
 
 SELECTORS = ["uniform", "disagreement", "entropy", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
 CPU = torch.device("cpu")
@@ -60,11 +61,14 @@ QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_step
 
 # ---------------------------------------------------------------------------------------------- data
 def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
-    """Runs sac_true_reward.py with snapshots, rolls out every snapshot and a random policy."""
+    """Runs sac_true_reward.py with snapshots (the pre-trained actor and every `steps / snapshots` steps), rolls out
+    every snapshot and a random policy. One torch thread, so that pools for several envs can be made in parallel."""
+    torch.set_num_threads(1)
     sac_out = data_dir / "sac"
     every = size["steps"] // size["snapshots"]
+    pretrained = size["seed_steps"] + size["unsup"]
     cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--env", env_name, "--seed", str(seed),
-           "--num-seed-steps", str(size["seed_steps"]), "--num-unsup-steps", str(size["unsup"]),
+           "--num-threads", "1", "--num-seed-steps", str(size["seed_steps"]), "--num-unsup-steps", str(size["unsup"]),
            "--num-train-steps", str(size["steps"]), "--hidden-dim", str(size["hidden"]), "--batch-size",
            str(size["batch"]), "--eval-frequency", str(size["steps"]), "--num-eval-episodes", "1",
            "--snapshot-every", str(every), "--checkpoint-every", str(size["steps"]), "--output-dir", str(sac_out)]
@@ -73,8 +77,9 @@ def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
     env = DMCEnv(env_name, seed + 7)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    policies = [("random", None)] + [(p.stem, p) for p in sorted(run_dir.glob("snapshots/actor_*.pt"),
-                                                                key=lambda p: int(p.stem.split("_")[1]))]
+    snapshots = sorted(run_dir.glob("snapshots/actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    policies = [("random", None)] + [(f"pretrained_{p.stem}" if p.stem == f"actor_{pretrained}" else p.stem, p)
+                                     for p in snapshots]
     inputs, rewards, sources = [], [], []
     for name, path in policies:
         actor = None
@@ -97,21 +102,31 @@ def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
             rewards.append(np.array(r, np.float32))
             sources.append(name)
     data = dict(inputs=np.stack(inputs), rewards=np.stack(rewards), obs_dim=env.obs_dim, act_dim=env.act_dim)
-    provenance = dict(command=cmd, env=env_name, seed=seed, rollout_env_seed=seed + 7, snapshot_steps=[
-        int(n.split("_")[1]) for n, _ in policies[1:]], episodes_per_policy=size["episodes"], sources=sources,
-        episode_returns=[float(x) for x in data["rewards"].sum(1)])
+    provenance = dict(command=cmd, env=env_name, seed=seed, rollout_env_seed=seed + 7,
+                      snapshot_steps=[int(n.split("_")[-1]) for n, _ in policies[1:]], pretrained_step=pretrained,
+                      episodes_per_policy=size["episodes"], sources=sources,
+                      episode_returns=[float(x) for x in data["rewards"].sum(1)])
     return data, provenance
 
 
+def pool_dir(env_name: str, data_root: Path, quick: bool) -> Path:
+    return data_root / ("quick" if quick else "full") / env_name
+
+
+def make_pool(task: tuple) -> None:
+    """Generates and caches one env's pool (a worker task); written to a temporary name, then renamed."""
+    env_name, data_root, quick = task
+    d = pool_dir(env_name, data_root, quick)
+    d.mkdir(parents=True, exist_ok=True)
+    print(f"generating the episode pool for {env_name} in {d} (once)", file=sys.stderr)
+    data, provenance = generate(env_name, d, QUICK if quick else FULL)
+    (d / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
+    np.savez_compressed(d / "pool.tmp.npz", **data)
+    (d / "pool.tmp.npz").replace(d / "pool.npz")
+
+
 def load_data(env_name: str, data_root: Path, quick: bool) -> dict:
-    d = data_root / ("quick" if quick else "full") / env_name
-    if not (d / "pool.npz").exists():
-        d.mkdir(parents=True, exist_ok=True)
-        print(f"generating the episode pool for {env_name} in {d} (once)", file=sys.stderr)
-        data, provenance = generate(env_name, d, QUICK if quick else FULL)
-        np.savez_compressed(d / "pool.npz", **data)
-        (d / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
-    z = np.load(d / "pool.npz")
+    z = np.load(pool_dir(env_name, data_root, quick) / "pool.npz")
     return dict(inputs=z["inputs"], rewards=z["rewards"], obs_dim=int(z["obs_dim"]), act_dim=int(z["act_dim"]))
 
 
@@ -212,12 +227,6 @@ def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None,
 
 
 # ---------------------------------------------------------------------------------------------- report
-def bootstrap_ci(values: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple:
-    rng = np.random.default_rng(seed)
-    means = values[rng.integers(0, len(values), size=(reps, len(values)))].mean(1)
-    return tuple(np.percentile(means, [2.5, 97.5]))
-
-
 def report(results: dict, out: Path, selectors, budgets) -> str:
     """results[(env, selector, budget)] = list over seeds of row lists. Writes the figure, returns Markdown."""
     import matplotlib
@@ -234,8 +243,8 @@ def report(results: dict, out: Path, selectors, budgets) -> str:
         ref = results.get((env, "uniform", top))
         target = float(np.mean([rows[-1]["accuracy"] for rows in ref])) if ref else float("nan")
         lines += [f"### {env}", "", f"Target: uniform's mean accuracy with {top} labels = {target:.3f}.", "",
-                  "| selector | budget | seeds | labels to reach target | final accuracy [95% CI] | Spearman | "
-                  "Pearson | log-loss | diversity | select time |", "|" + "---|" * 10]
+                  "| selector | budget | seeds | labels to reach target | final accuracy [95% CI] | vs uniform, paired "
+                  "[95% CI] | Spearman | Pearson | log-loss | diversity | select time |", "|" + "---|" * 11]
         for j, budget in enumerate(budgets):
             ax = axes[i, j]
             for selector in selectors:
@@ -244,18 +253,24 @@ def report(results: dict, out: Path, selectors, budgets) -> str:
                     continue
                 x = np.array([r["labels_used"] for r in seeds[0]])
                 acc = np.array([[r["accuracy"] for r in rows] for rows in seeds])
-                ci = np.array([bootstrap_ci(acc[:, k]) for k in range(acc.shape[1])])
+                ci = np.array(bootstrap_ci(acc, lambda a: a.mean(0))).T
                 ax.plot(x, acc.mean(0), color=colours.get(selector), label=f"{selector} ({len(seeds)} seeds)")
                 ax.fill_between(x, ci[:, 0], ci[:, 1], color=colours.get(selector), alpha=0.15, linewidth=0)
                 mean = acc.mean(0)
                 reached = np.flatnonzero(mean >= target)
                 final = acc[:, -1]
-                lo, hi = bootstrap_ci(final)
+                lo, hi = bootstrap_ci(final, np.mean)
                 col = lambda key: np.mean([rows[-1][key] for rows in seeds])
+                later = lambda key: np.mean([[r[key] for r in rows[1:]] for rows in seeds])  # the selector's sessions
+                base_seeds = results.get((env, "uniform", budget), [])
+                paired = "-"
+                if selector != "uniform" and len(base_seeds) == len(seeds):
+                    delta = final - np.array([rows[-1]["accuracy"] for rows in base_seeds])
+                    paired = "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *bootstrap_ci(delta, np.mean))
                 lines.append(f"| {selector} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
-                             f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {col('spearman'):.3f} | {col('pearson'):.3f} | "
-                             f"{col('logloss'):.3f} | {np.mean([[r['diversity'] for r in rows[1:]] for rows in seeds]):.1f} | "
-                             f"{np.mean([[r['select_time'] for r in rows[1:]] for rows in seeds]):.2f} s |")
+                             f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {paired} | {col('spearman'):.3f} | "
+                             f"{col('pearson'):.3f} | {col('logloss'):.3f} | {later('diversity'):.1f} | "
+                             f"{later('select_time'):.2f} s |")
             ax.set_title(f"{env}, budget {budget}")
             ax.set_xlabel("labels used")
             ax.set_ylabel("held-out preference accuracy")
@@ -284,7 +299,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--test-pairs", type=int, default=None, help="held-out pairs (default 1000; --quick: 300)")
     p.add_argument("--ensemble", choices=["pebble", "diverse", "script"], default="pebble",
                    help="one ensemble for every selector (default) or each script's own default")
-    p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
+                   help="the scripts' --precision for the reward ensemble; bf16 (default) halves the runtime here, "
+                        "fp32 is the scripts' default (README: both measured)")
     p.add_argument("--reward-update", type=int, default=0,
                    help="override the reward-training epochs cap (0: the scripts' 50; --quick: 10)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes, one torch thread each")
@@ -310,18 +327,27 @@ def run_cell(task: tuple) -> tuple:
     opts.env_name = env
     test = test_pairs(data, opts.segment, opts.test_pairs)
     t = time.time()
-    return task[:4], protocol(selector, data, budget, seed, opts, test, Projection(pair_features(test))), time.time() - t
+    rows = protocol(selector, data, budget, seed, opts, test, Projection(pair_features(test)))
+    return task[:4], rows, time.time() - t
 
 
 def main(argv=None) -> int:
     opts = parse_args(argv)
     opts.out.mkdir(parents=True, exist_ok=True)
     start = time.time()
+    spawn = multiprocessing.get_context("spawn")
+    missing = [(env, opts.data, opts.quick) for env in opts.env
+               if not (pool_dir(env, opts.data, opts.quick) / "pool.npz").exists()]
+    if missing:
+        with concurrent.futures.ProcessPoolExecutor(min(opts.jobs, len(missing)), mp_context=spawn) as pool:
+            list(pool.map(make_pool, missing))
+        print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
     data = {env: load_data(env, opts.data, opts.quick) for env in opts.env}
     tasks = [(env, selector, budget, seed, data[env], opts) for env in opts.env for budget in opts.budgets
              for selector in opts.selectors for seed in range(opts.seeds)]
+    tasks.sort(key=lambda t: (-t[2], t[0] != "quadruped_walk"))  # longest first (stable): the workers end together
     results = {}
-    with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=spawn) as pool:
         for (env, selector, budget, seed), rows, seconds in pool.map(run_cell, tasks):
             results.setdefault((env, selector, budget), []).append(rows)
             (opts.out / env).mkdir(exist_ok=True)

@@ -1,5 +1,6 @@
 """benchmarks/feedback_efficiency.py: a paired, deterministic protocol over the scripts' own selectors."""
 import importlib
+import json
 import subprocess
 import sys
 
@@ -64,6 +65,12 @@ def test_quick_mode_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     csvs = sorted((out / "walker_walk").glob("*.csv"))
     assert len(csvs) == 6 * 2 and all(len(p.read_text().splitlines()) == 11 for p in csvs)
-    assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in (out / "results.md").read_text()
-    provenance = (tmp_path / "data" / "quick" / "walker_walk" / "provenance.json").read_text()
-    assert "snapshot_steps" in provenance and "sac_true_reward.py" in provenance
+    table = (out / "results.md").read_text()
+    assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in table
+    rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert [r[0] for r in rows] == ["| " + s for s in fe.SELECTORS]
+    assert rows[0][5] == "-" and all(r[5].startswith(("+", "-0")) for r in rows[1:])  # paired deltas vs uniform
+    provenance = json.loads((tmp_path / "data" / "quick" / "walker_walk" / "provenance.json").read_text())
+    assert "sac_true_reward.py" in " ".join(provenance["command"]) and provenance["pretrained_step"] == 1500
+    assert sorted(set(provenance["sources"])) == ["actor_3000", "pretrained_actor_1500", "random"]
+    assert len(provenance["episode_returns"]) == 3 * 2
