@@ -37,6 +37,7 @@ import concurrent.futures
 import importlib
 import json
 import multiprocessing
+import os
 import subprocess
 import sys
 import time
@@ -335,6 +336,8 @@ def main(argv=None) -> int:
     opts = parse_args(argv)
     opts.out.mkdir(parents=True, exist_ok=True)
     start = time.time()
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"  # read by each spawned worker at start: one core each, NumPy's BLAS included
     spawn = multiprocessing.get_context("spawn")
     missing = [(env, opts.data, opts.quick) for env in opts.env
                if not (pool_dir(env, opts.data, opts.quick) / "pool.npz").exists()]
