@@ -24,6 +24,7 @@ After every session it measures, on a fixed held-out set of segment pairs from t
   - Spearman and Pearson correlation of predicted against true segment return;
   - log-loss of the Bradley-Terry prediction;
   - the diversity of the session's queries (mean pairwise distance in a fixed PCA space of pair features);
+  - the return gap of the session's queries (mean |true return of segment 1 - of segment 2|);
   - the selection time.
 
 Output under --out:
@@ -223,8 +224,13 @@ def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None,
         train_acc, epochs = module.train_reward(model, prefs, args, rng)
         rows.append(dict(session=session + 1, labels_used=total, labels_stored=labeled, train_accuracy=train_acc,
                          epochs=epochs, **metrics(model, test), diversity=projection.diversity(pair_features(queries)),
-                         select_time=select_time))
+                         return_gap=return_gap(queries), select_time=select_time))
     return rows
+
+
+def return_gap(queries) -> float:
+    """Mean absolute difference of the true returns of the two segments of each query: small = hard pairs."""
+    return float(np.abs(queries.r1.sum(1, dtype=np.float64) - queries.r2.sum(1, dtype=np.float64)).mean())
 
 
 # ---------------------------------------------------------------------------------------------- report
@@ -245,7 +251,7 @@ def report(results: dict, out: Path, selectors, budgets) -> str:
         target = float(np.mean([rows[-1]["accuracy"] for rows in ref])) if ref else float("nan")
         lines += [f"### {env}", "", f"Target: uniform's mean accuracy with {top} labels = {target:.3f}.", "",
                   "| selector | budget | seeds | labels to reach target | final accuracy [95% CI] | vs uniform, paired "
-                  "[95% CI] | Spearman | Pearson | log-loss | diversity | select time |", "|" + "---|" * 11]
+                  "[95% CI] | Spearman | Pearson | log-loss | diversity | return gap | select time |", "|" + "---|" * 12]
         for j, budget in enumerate(budgets):
             ax = axes[i, j]
             for selector in selectors:
@@ -271,7 +277,7 @@ def report(results: dict, out: Path, selectors, budgets) -> str:
                 lines.append(f"| {selector} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
                              f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {paired} | {col('spearman'):.3f} | "
                              f"{col('pearson'):.3f} | {col('logloss'):.3f} | {later('diversity'):.1f} | "
-                             f"{later('select_time'):.2f} s |")
+                             f"{later('return_gap'):.1f} | {later('select_time'):.2f} s |")
             ax.set_title(f"{env}, budget {budget}")
             ax.set_xlabel("labels used")
             ax.set_ylabel("held-out preference accuracy")

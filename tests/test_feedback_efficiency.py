@@ -45,6 +45,12 @@ def test_protocol_is_deterministic_and_paired_across_selectors(linear_pool):
     assert strip(u)[1:] != strip(a)[1:]
 
 
+def test_return_gap_is_the_mean_absolute_difference_of_true_segment_returns():
+    from types import SimpleNamespace
+    queries = SimpleNamespace(r1=np.array([[1.0, 2.0], [0.0, 0.5]]), r2=np.array([[0.0, 0.0], [3.0, 1.5]]))
+    assert fe.return_gap(queries) == pytest.approx((3.0 + 4.0) / 2)
+
+
 def test_the_benchmark_runs_the_scripts_own_selection_functions(linear_pool, monkeypatch):
     for name in ("select_queries", "cluster_select", "disagreement", "mean_member_entropy", "extreme_pairs",
                  "train_reward", "sample_uniform", "pca", "kmeans"):
@@ -70,6 +76,7 @@ def test_quick_mode_end_to_end(tmp_path):
     rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
     assert [r[0] for r in rows] == ["| " + s for s in fe.SELECTORS]
     assert rows[0][5] == "-" and all(r[5].startswith(("+", "-0")) for r in rows[1:])  # paired deltas vs uniform
+    assert all(float(r[10]) > 0 for r in rows)  # return gap of the chosen pairs
     provenance = json.loads((tmp_path / "data" / "quick" / "walker_walk" / "provenance.json").read_text())
     assert "sac_true_reward.py" in " ".join(provenance["command"]) and provenance["pretrained_step"] == 1500
     assert sorted(set(provenance["sources"])) == ["actor_3000", "pretrained_actor_1500", "random"]
