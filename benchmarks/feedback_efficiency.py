@@ -173,9 +173,14 @@ def rank(x: np.ndarray) -> np.ndarray:
     return r
 
 
+def true_returns(q) -> tuple:
+    """The true returns of the two segments of each pair."""
+    return q.r1.sum(1).astype(np.float64), q.r2.sum(1).astype(np.float64)
+
+
 def metrics(model, test) -> dict:
     p1, p2 = model.segment_returns(test.sa1).mean(0), model.segment_returns(test.sa2).mean(0)
-    t1, t2 = test.r1.sum(1).astype(np.float64), test.r2.sum(1).astype(np.float64)
+    t1, t2 = true_returns(test)
     decided = t1 != t2
     y = (t2 > t1)[decided]
     prob = np.clip(1 / (1 + np.exp(-(p2 - p1)[decided])), 1e-7, 1 - 1e-7)
@@ -183,6 +188,12 @@ def metrics(model, test) -> dict:
     return dict(accuracy=float(((p2 > p1)[decided] == y).mean()), pearson=float(np.corrcoef(pred, true)[0, 1]),
                 spearman=float(np.corrcoef(rank(pred), rank(true))[0, 1]),
                 logloss=float(-(y * np.log(prob) + (1 - y) * np.log(1 - prob)).mean()))
+
+
+def return_gap(queries) -> float:
+    """Mean absolute difference of the true returns of the two segments of each query: small = hard pairs."""
+    t1, t2 = true_returns(queries)
+    return float(np.abs(t1 - t2).mean())
 
 
 def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None, projection=None) -> list:
@@ -226,11 +237,6 @@ def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None,
                          epochs=epochs, **metrics(model, test), diversity=projection.diversity(pair_features(queries)),
                          return_gap=return_gap(queries), select_time=select_time))
     return rows
-
-
-def return_gap(queries) -> float:
-    """Mean absolute difference of the true returns of the two segments of each query: small = hard pairs."""
-    return float(np.abs(queries.r1.sum(1, dtype=np.float64) - queries.r2.sum(1, dtype=np.float64)).mean())
 
 
 # ---------------------------------------------------------------------------------------------- report
