@@ -25,7 +25,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple, Optional
+from typing import Annotated, Literal, NamedTuple, Optional
 
 import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
 import numpy as np
@@ -33,14 +33,32 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from tqdm import tqdm
 
 from common import checkpoint
 from common.env import DMCEnv
-from common.logger import RunLogger
-from common.rundir import DONE, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
+from common.logger import Console, RunLogger
+from common.rundir import DONE, check_flags, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
 from common.seeding import seed_everything
 from common.teacher import EQUAL, Teacher
+
+
+# Values the dissertation's section 4.1 commands give (BPref's scripts); other envs use BPref's yaml defaults.
+PRESETS = {
+    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_interact=20_000,
+                        max_feedback=1000, reward_update=50, num_unsup_steps=9000),
+    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=30_000,
+                           max_feedback=1000, reward_update=50, num_unsup_steps=9000),
+}
+YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
+                     max_feedback=1400, reward_update=200, num_unsup_steps=5000)
+
+
+def preset(name: str, derived: str = ""):
+    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value."""
+    hint = derived or ", ".join([f"{env} {values[name]}" for env, values in PRESETS.items()]
+                                + [f"other tasks {YAML_DEFAULTS[name]}"])
+    return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
+                         help_behavior_hint=f"(default: {hint})")
 
 
 @dataclass
@@ -51,18 +69,18 @@ class Args:
     """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
-    num_unsup_steps: Optional[int] = None
-    """steps of state-entropy pre-training after the seed steps (preset; else 5000)"""
-    num_train_steps: Optional[int] = None
-    """total environment steps (preset; else 1000000)"""
-    num_interact: Optional[int] = None
-    """environment steps between feedback sessions after the first (preset; else 5000)"""
-    max_feedback: Optional[int] = None
-    """query budget: total number of queries asked, skipped ones included (preset; else 1400)"""
-    reward_batch: Optional[int] = None
-    """queries per feedback session (default: max_feedback // 10, i.e. ten sessions)"""
-    reward_update: Optional[int] = None
-    """maximum reward-training epochs per session, early stop at 97% training accuracy (preset; else 200)"""
+    num_unsup_steps: Annotated[Optional[int], preset("num_unsup_steps")] = None
+    """steps of state-entropy pre-training after the seed steps"""
+    num_train_steps: Annotated[Optional[int], preset("num_train_steps")] = None
+    """total environment steps"""
+    num_interact: Annotated[Optional[int], preset("num_interact")] = None
+    """environment steps between feedback sessions after the first"""
+    max_feedback: Annotated[Optional[int], preset("max_feedback")] = None
+    """query budget: total number of queries asked, skipped ones included"""
+    reward_batch: Annotated[Optional[int], preset("reward_batch", "max_feedback // 10")] = None
+    """queries per feedback session (ten sessions by default)"""
+    reward_update: Annotated[Optional[int], preset("reward_update")] = None
+    """maximum reward-training epochs per session, early stop at 97% training accuracy"""
     reward_lr: float = 3e-4
     """Adam learning rate of the reward ensemble"""
     segment: int = 50
@@ -83,10 +101,10 @@ class Args:
     """skip-threshold factor of the mean segment return (0: never skip)"""
     teacher_eps_equal: float = 0.0
     """equal-threshold factor of the mean segment return (0: never 'equal')"""
-    actor_lr: Optional[float] = None
-    """actor Adam learning rate (preset; else 1e-4)"""
-    critic_lr: Optional[float] = None
-    """critic Adam learning rate (preset; else 1e-4)"""
+    actor_lr: Annotated[Optional[float], preset("actor_lr")] = None
+    """actor Adam learning rate"""
+    critic_lr: Annotated[Optional[float], preset("critic_lr")] = None
+    """critic Adam learning rate"""
     alpha_lr: float = 1e-4
     """temperature Adam learning rate"""
     batch_size: int = 1024
@@ -111,8 +129,8 @@ class Args:
     """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
     num_eval_episodes: int = 10
     """episodes per evaluation, deterministic policy, on a separate env"""
-    replay_buffer_capacity: Optional[int] = None
-    """replay buffer size (default: num_train_steps, so it never wraps)"""
+    replay_buffer_capacity: Annotated[Optional[int], preset("replay_buffer_capacity", "num_train_steps")] = None
+    """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
     """reproduce BPref's behaviour-changing quirks (README); --no-bpref-quirks for the corrected behaviour"""
     precision: Literal["fp32", "bf16"] = "fp32"
@@ -133,6 +151,10 @@ class Args:
     """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
     checkpoint_every: int = 20000
     """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
+    keep_checkpoints: bool = False
+    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (default: deleted once DONE is written)"""
+    progress_every: float = 300.0
+    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
     # ============================== VARIANT ARGS: begin ==============================
     ensemble: Literal["pebble", "diverse"] = "diverse"
     """reward ensemble: pebble (identical members) or diverse (the dissertation's three architectures)"""
@@ -161,15 +183,6 @@ class Args:
     # ============================== VARIANT ARGS: end ================================
 
 
-# Values the dissertation's section 4.1 commands give (BPref's scripts); other envs use BPref's yaml defaults.
-PRESETS = {
-    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_interact=20_000,
-                        max_feedback=1000, reward_update=50, num_unsup_steps=9000),
-    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=30_000,
-                           max_feedback=1000, reward_update=50, num_unsup_steps=9000),
-}
-YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
-                     max_feedback=1400, reward_update=200, num_unsup_steps=5000)
 VARIANT = Path(__file__).stem
 
 
@@ -217,6 +230,9 @@ def validate(args: Args, episode_length: int) -> None:
     if first < episode_length:
         raise ValueError(f"num_seed_steps + num_unsup_steps = {first} leaves no complete episode "
                          f"({episode_length} steps) to draw the first queries from")
+    if args.replay_buffer_capacity < episode_length:
+        raise ValueError(f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
+                         f"({episode_length} steps)")
     longest = episode_length - 1 if args.bpref_quirks else episode_length
     if args.segment > longest:
         raise ValueError(f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)")
@@ -246,6 +262,14 @@ def orthogonal_init(m: nn.Module) -> None:
         nn.init.zeros_(m.bias)
 
 
+def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
+    """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
+    a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
+    h = net[:-head](x)
+    with torch.autocast(h.device.type, enabled=False):
+        return net[-head:](h.float())
+
+
 class Actor(nn.Module):
     """Tanh-squashed diagonal Gaussian; log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
 
@@ -255,7 +279,7 @@ class Actor(nn.Module):
         self.apply(orthogonal_init)
 
     def forward(self, obs):
-        mu, raw = self.net(obs).float().chunk(2, dim=-1)
+        mu, raw = fp32_head(self.net, obs).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
         return mu, log_std
 
@@ -278,7 +302,7 @@ class DoubleQ(nn.Module):
 
     def forward(self, obs, act):
         x = torch.cat([obs, act], dim=-1)
-        return self.q1(x).float(), self.q2(x).float()
+        return fp32_head(self.q1, x), fp32_head(self.q2, x)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
@@ -505,7 +529,7 @@ class RewardEnsemble(nn.Module):
     def member_rewards(self, x: torch.Tensor) -> torch.Tensor:
         """Per-member reward of each (s, a) row: shape (E, *x.shape[:-1])."""
         with self.autocast:
-            return torch.stack([m(x).squeeze(-1).float() for m in self.members])
+            return torch.stack([fp32_head(m, x, head=2).squeeze(-1) for m in self.members])
 
     @torch.inference_mode()
     def predict(self, x: torch.Tensor) -> torch.Tensor:
@@ -570,7 +594,7 @@ def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batc
             idx = perms[e][s:s + batch]
             x = torch.cat([prefs.seg1[idx], prefs.seg2[idx]])
             with model.autocast:
-                r = member(x).float().sum(dim=(1, 2))
+                r = fp32_head(member, x, head=2).sum(dim=(1, 2))
             logits = torch.stack(r.chunk(2), dim=-1)
             labels = prefs.label[idx]
             loss = loss + preference_loss(logits, labels)
@@ -611,9 +635,14 @@ class QueryPool:
             self.slot, self.t = (self.slot + 1) % self.slots, 0
 
     def state_dict(self) -> dict:
-        return dict(vars(self))
+        """Only the slots written so far (they fill in order until the ring wraps)."""
+        used = min(self.complete + 1, self.slots)
+        return dict(vars(self), inputs=self.inputs[:used], rewards=self.rewards[:used])
 
     def load_state_dict(self, state: dict) -> None:
+        state = dict(state)
+        used = len(state["inputs"])
+        self.inputs[:used], self.rewards[:used] = state.pop("inputs"), state.pop("rewards")
         vars(self).update(state)
 
     def episodes(self) -> np.ndarray:
@@ -648,6 +677,9 @@ def validate_selection(args: Args) -> None:
         raise ValueError(f"--pca-variance must be in (0, 1], got {args.pca_variance}")
     if args.pca_components is not None and args.pca_components < 1:
         raise ValueError(f"--pca-components must be >= 1, got {args.pca_components}")
+    if args.n_clusters > args.large_batch * args.reward_batch:
+        raise ValueError(f"--n-clusters {args.n_clusters} is above the {args.large_batch * args.reward_batch} "
+                         f"candidates of a session (large_batch * reward_batch)")
 
 
 def zscore(x: np.ndarray) -> np.ndarray:
@@ -904,6 +936,7 @@ class Progress:
 def main(args: Args) -> dict:
     args = resolve(args)
     try:
+        check_flags(args)
         env = DMCEnv(args.env, args.seed)
         episode_length = env.episode_length
         validate(args, episode_length)
@@ -992,8 +1025,8 @@ def main(args: Args) -> dict:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
         signal.signal(sig, on_signal)
     start = episode_start = time.time() - p.elapsed
-    bar = tqdm(total=args.num_train_steps, initial=p.step, unit="step", dynamic_ncols=True, disable=None,
-               mininterval=1.0)
+    console = Console(dict(seed=args.num_seed_steps, pretrain=first_session, train=args.num_train_steps), p.step,
+                      args.progress_every, args.max_feedback)
 
     def run_eval():
         mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
@@ -1001,6 +1034,7 @@ def main(args: Args) -> dict:
         logger.log("eval", dict(step=p.step, episode=p.episode, episode_reward=mean, episode_reward_std=std,
                                 true_episode_reward=mean, total_feedback=p.total_feedback,
                                 labeled_feedback=p.labeled_feedback, wall_time=time.time() - start), p.step)
+        console.line(f"eval at step {p.step}: return {mean:.1f} +- {std:.1f} over {args.num_eval_episodes} episodes")
 
     def feedback_session(first: bool):
         n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - p.total_feedback)
@@ -1023,6 +1057,9 @@ def main(args: Args) -> dict:
                                     reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip,
                                     thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=t2 - t1,
                                     relabel_time=time.time() - t2), p.step)
+        console.line(f"session {p.sessions} at step {p.step}: {n} queries, {len(labels)} labelled, feedback "
+                     f"{p.total_feedback}/{args.max_feedback}, reward accuracy {accuracy:.3f} after {epochs} epochs, "
+                     f"{time.time() - t0:.1f} s")
 
     def save_checkpoint():
         t = time.time()
@@ -1071,7 +1108,7 @@ def main(args: Args) -> dict:
         buffer.add(obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
         obs = next_obs
         p.episode_step, p.step, p.interact_count = p.episode_step + 1, p.step + 1, p.interact_count + 1
-        bar.update(1)
+        console.tick(p.step, p.last_eval, p.total_feedback)
 
         if p.done:
             duration = time.time() - episode_start
@@ -1086,18 +1123,16 @@ def main(args: Args) -> dict:
             recent_true_returns.append(p.true_episode_reward)
             if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
                 run_eval()  # at the first episode end at or after each multiple of eval_frequency
-            bar.set_postfix(eval=f"{p.last_eval:.1f}", feedback=f"{p.total_feedback}/{args.max_feedback}",
-                            refresh=False)
         if stop or (p.step % args.checkpoint_every == 0 and p.step < args.num_train_steps):
             save_checkpoint()
             if stop:
                 logger.close()
-                bar.close()
+                console.close()
                 print(f"stopped by {signal.Signals(stop[0]).name} at step {p.step}; checkpoint written to {run_dir}; "
                       f"run the same command to resume", file=sys.stderr)
                 raise SystemExit(checkpoint.EXIT_PREEMPTED)
 
-    bar.close()
+    console.close()
     if p.last_eval_step != p.step:
         run_eval()  # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
     save_checkpoint()
@@ -1109,6 +1144,8 @@ def main(args: Args) -> dict:
     summary = dict(step=p.step, episode=p.episode, final_eval_return=p.last_eval, total_feedback=p.total_feedback,
                    labeled_feedback=p.labeled_feedback, sessions=p.sessions, wall_time=time.time() - start)
     write_json(run_dir / DONE, summary)
+    if not args.keep_checkpoints:
+        checkpoint.remove(run_dir)  # DONE and model_final.pt hold what a finished run is for
     print(json.dumps(summary))
     return summary
 

@@ -21,7 +21,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
 import numpy as np
@@ -29,13 +29,28 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from tqdm import tqdm
 
 from common import checkpoint
 from common.env import DMCEnv
-from common.logger import RunLogger
-from common.rundir import DONE, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
+from common.logger import Console, RunLogger
+from common.rundir import DONE, check_flags, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
 from common.seeding import seed_everything
+
+
+# The SAC part of the dissertation's section 4.1 commands (BPref's scripts); other envs use BPref's yaml defaults.
+PRESETS = {
+    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_unsup_steps=9000),
+    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=9000),
+}
+YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000)
+
+
+def preset(name: str, derived: str = ""):
+    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value."""
+    hint = derived or ", ".join([f"{env} {values[name]}" for env, values in PRESETS.items()]
+                                + [f"other tasks {YAML_DEFAULTS[name]}"])
+    return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
+                         help_behavior_hint=f"(default: {hint})")
 
 
 @dataclass
@@ -46,14 +61,14 @@ class Args:
     """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
-    num_unsup_steps: Optional[int] = None
-    """steps of state-entropy pre-training after the seed steps (preset; else 5000)"""
-    num_train_steps: Optional[int] = None
-    """total environment steps (preset; else 1000000)"""
-    actor_lr: Optional[float] = None
-    """actor Adam learning rate (preset; else 1e-4)"""
-    critic_lr: Optional[float] = None
-    """critic Adam learning rate (preset; else 1e-4)"""
+    num_unsup_steps: Annotated[Optional[int], preset("num_unsup_steps")] = None
+    """steps of state-entropy pre-training after the seed steps"""
+    num_train_steps: Annotated[Optional[int], preset("num_train_steps")] = None
+    """total environment steps"""
+    actor_lr: Annotated[Optional[float], preset("actor_lr")] = None
+    """actor Adam learning rate"""
+    critic_lr: Annotated[Optional[float], preset("critic_lr")] = None
+    """critic Adam learning rate"""
     alpha_lr: float = 1e-4
     """temperature Adam learning rate"""
     batch_size: int = 1024
@@ -78,8 +93,8 @@ class Args:
     """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
     num_eval_episodes: int = 10
     """episodes per evaluation, deterministic policy, on a separate env"""
-    replay_buffer_capacity: Optional[int] = None
-    """replay buffer size (default: num_train_steps, so it never wraps)"""
+    replay_buffer_capacity: Annotated[Optional[int], preset("replay_buffer_capacity", "num_train_steps")] = None
+    """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
     """BPref's running-std quirk of the pre-training normaliser (README); --no-bpref-quirks for the corrected one"""
     precision: Literal["fp32", "bf16"] = "fp32"
@@ -100,17 +115,15 @@ class Args:
     """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
     checkpoint_every: int = 20000
     """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
+    keep_checkpoints: bool = False
+    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (default: deleted once DONE is written)"""
+    progress_every: float = 300.0
+    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
     snapshot_every: int = 0
     """also save the actor as snapshots/actor_{step}.pt every this many steps and at the end of pre-training
     (0: never), e.g. for a pool of episodes of mixed quality (benchmarks/feedback_efficiency.py)"""
 
 
-# The SAC part of the dissertation's section 4.1 commands (BPref's scripts); other envs use BPref's yaml defaults.
-PRESETS = {
-    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_unsup_steps=9000),
-    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=9000),
-}
-YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000)
 VARIANT = Path(__file__).stem
 
 
@@ -143,6 +156,9 @@ def validate(args: Args, episode_length: int) -> None:
                          f"below --num-train-steps {args.num_train_steps}")
     if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
         raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+    if args.replay_buffer_capacity < episode_length:
+        raise ValueError(f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
+                         f"({episode_length} steps)")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -166,6 +182,14 @@ def orthogonal_init(m: nn.Module) -> None:
         nn.init.zeros_(m.bias)
 
 
+def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
+    """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
+    a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
+    h = net[:-head](x)
+    with torch.autocast(h.device.type, enabled=False):
+        return net[-head:](h.float())
+
+
 class Actor(nn.Module):
     """Tanh-squashed diagonal Gaussian; log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
 
@@ -175,7 +199,7 @@ class Actor(nn.Module):
         self.apply(orthogonal_init)
 
     def forward(self, obs):
-        mu, raw = self.net(obs).float().chunk(2, dim=-1)
+        mu, raw = fp32_head(self.net, obs).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
         return mu, log_std
 
@@ -198,7 +222,7 @@ class DoubleQ(nn.Module):
 
     def forward(self, obs, act):
         x = torch.cat([obs, act], dim=-1)
-        return self.q1(x).float(), self.q2(x).float()
+        return fp32_head(self.q1, x), fp32_head(self.q2, x)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
@@ -438,6 +462,7 @@ class Progress:
 def main(args: Args) -> dict:
     args = resolve(args)
     try:
+        check_flags(args)
         env = DMCEnv(args.env, args.seed)
         episode_length = env.episode_length
         validate(args, episode_length)
@@ -511,8 +536,8 @@ def main(args: Args) -> dict:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
         signal.signal(sig, on_signal)
     start = episode_start = time.time() - p.elapsed
-    bar = tqdm(total=args.num_train_steps, initial=p.step, unit="step", dynamic_ncols=True, disable=None,
-               mininterval=1.0)
+    console = Console(dict(seed=args.num_seed_steps, pretrain=reset_step, train=args.num_train_steps), p.step,
+                      args.progress_every, max_feedback=0)
 
     def run_eval():
         mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
@@ -520,6 +545,7 @@ def main(args: Args) -> dict:
         logger.log("eval", dict(step=p.step, episode=p.episode, episode_reward=mean, episode_reward_std=std,
                                 true_episode_reward=mean, total_feedback=p.total_feedback,
                                 labeled_feedback=p.labeled_feedback, wall_time=time.time() - start), p.step)
+        console.line(f"eval at step {p.step}: return {mean:.1f} +- {std:.1f} over {args.num_eval_episodes} episodes")
 
     def save_checkpoint():
         t = time.time()
@@ -560,7 +586,7 @@ def main(args: Args) -> dict:
         buffer.add(obs, action, reward, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
         obs = next_obs
         p.episode_step, p.step = p.episode_step + 1, p.step + 1
-        bar.update(1)
+        console.tick(p.step, p.last_eval, p.total_feedback)
 
         if p.done:
             duration = time.time() - episode_start
@@ -574,7 +600,6 @@ def main(args: Args) -> dict:
             metrics.clear()
             if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
                 run_eval()  # at the first episode end at or after each multiple of eval_frequency
-            bar.set_postfix(eval=f"{p.last_eval:.1f}", refresh=False)
         if args.snapshot_every and (p.step % args.snapshot_every == 0 or p.step == reset_step):
             (run_dir / "snapshots").mkdir(exist_ok=True)
             save_torch(run_dir / "snapshots" / f"actor_{p.step}.pt", agent.actor.state_dict())
@@ -582,12 +607,12 @@ def main(args: Args) -> dict:
             save_checkpoint()
             if stop:
                 logger.close()
-                bar.close()
+                console.close()
                 print(f"stopped by {signal.Signals(stop[0]).name} at step {p.step}; checkpoint written to {run_dir}; "
                       f"run the same command to resume", file=sys.stderr)
                 raise SystemExit(checkpoint.EXIT_PREEMPTED)
 
-    bar.close()
+    console.close()
     if p.last_eval_step != p.step:
         run_eval()  # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
     save_checkpoint()
@@ -598,6 +623,8 @@ def main(args: Args) -> dict:
     summary = dict(step=p.step, episode=p.episode, final_eval_return=p.last_eval, total_feedback=p.total_feedback,
                    labeled_feedback=p.labeled_feedback, wall_time=time.time() - start)
     write_json(run_dir / DONE, summary)
+    if not args.keep_checkpoints:
+        checkpoint.remove(run_dir)  # DONE and model_final.pt hold what a finished run is for
     print(json.dumps(summary))
     return summary
 

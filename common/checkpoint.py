@@ -37,11 +37,24 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def compact(obj):
+    """obj with every tensor that is a view into a larger storage replaced by a copy of its own elements: on the
+    CPU `buffer[:n].cpu()` is a view, and torch.save writes a view's whole storage (the buffer's capacity)."""
+    if isinstance(obj, dict):
+        return {k: compact(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)) and not hasattr(obj, "_fields"):
+        return type(obj)(compact(v) for v in obj)
+    if torch.is_tensor(obj) and obj.untyped_storage().nbytes() > obj.numel() * obj.element_size():
+        return obj.clone()
+    return obj
+
+
 def save(run_dir: Path, state: dict) -> int:
-    """Writes run_dir/checkpoint.pt atomically; the one it replaces becomes checkpoint.prev.pt. Returns bytes."""
+    """Writes run_dir/checkpoint.pt atomically; the one it replaces becomes checkpoint.prev.pt. Returns bytes.
+    Tensors are written compactly (compact), so a checkpoint grows with the steps taken, not the capacity."""
     tmp, latest = run_dir / (LATEST + ".tmp"), run_dir / LATEST
     with open(tmp, "wb") as f:
-        torch.save(state, f)
+        torch.save(compact(state), f)
         f.flush()
         os.fsync(f.fileno())
     if latest.exists():
@@ -55,9 +68,15 @@ def exists(run_dir: Path) -> bool:
     return (run_dir / LATEST).exists() or (run_dir / PREVIOUS).exists()
 
 
+def remove(run_dir: Path) -> None:
+    """Deletes both checkpoints (a finished run keeps model_final.pt; --keep-checkpoints keeps them too)."""
+    for name in (LATEST, PREVIOUS):
+        (run_dir / name).unlink(missing_ok=True)
+
+
 def load(run_dir: Path) -> dict:
-    """The latest readable checkpoint. An unreadable one is reported by name and the previous one is used;
-    raises ValueError when none can be read."""
+    """The latest readable checkpoint. An unreadable latest one is reported by name and the previous one is used;
+    raises ValueError, saying what to do, when none can be read."""
     errors = []
     for name in (LATEST, PREVIOUS):
         path = run_dir / name
@@ -65,8 +84,10 @@ def load(run_dir: Path) -> dict:
             continue
         try:
             return torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as err:  # truncated or corrupt file: any unpickling error
-            errors.append(f"{path}: {type(err).__name__}")
-            print(f"warning: checkpoint {path} is unreadable ({type(err).__name__}: {err}); trying the previous one",
-                  file=sys.stderr)
-    raise ValueError("no readable checkpoint: " + "; ".join(errors))
+        except Exception as err:  # empty, truncated or corrupt file: any unpickling error
+            errors.append(f"{name} is unreadable ({type(err).__name__})")
+            if name == LATEST and (run_dir / PREVIOUS).exists():
+                print(f"warning: checkpoint {path} is unreadable ({type(err).__name__}: {err}); trying the previous one",
+                      file=sys.stderr)
+    raise ValueError(f"no readable checkpoint in {run_dir}: {', '.join(errors)}; restore a good checkpoint file there, "
+                     f"or pass --overwrite to run it again from step 0 (its logs are replaced)")

@@ -3,9 +3,11 @@
 A resumed run truncates every CSV to the rows it had at its checkpoint and restarts TensorBoard with
 purge_step at the checkpoint's step (re-emitting the kept rows logged at that step), so the logs read as
 if the run had never stopped."""
+import collections
 import csv
 import math
 import os
+import time
 from pathlib import Path
 
 
@@ -85,3 +87,75 @@ class RunLogger:
         for t in self.tables.values():
             t.close()
         self.tb.close()
+
+
+def clock(seconds) -> str:
+    """h:mm:ss, or '-' when unknown."""
+    if seconds is None or not math.isfinite(seconds):
+        return "-"
+    s = int(seconds)
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+class Console:
+    """What a person watching a run sees. On a terminal a tqdm bar; elsewhere (tee, Slurm, nohup) a progress line
+    every `every` seconds. Both show the phase, its steps/s over the last `window` seconds, the time left (each
+    phase's remaining steps at the current phase's rate: the seed phase is fast, pre-training and SAC cost about the
+    same per step), the last evaluation and the feedback used. `line` prints a line of its own (sessions, evals).
+    phases: {name: the step it ends at}, in time order; the last ends at the run's total."""
+
+    def __init__(self, phases: dict, initial: int, every: float, max_feedback: int, window: float = 120.0):
+        from tqdm import tqdm
+
+        self.phases, self.every, self.max_feedback, self.window = phases, every, max_feedback, window
+        self.total = list(phases.values())[-1]
+        self.bar = tqdm(total=self.total, initial=initial, unit="step", dynamic_ncols=True, disable=None,
+                        mininterval=1.0, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        self.samples = collections.deque()  # (time, step) in the current phase, about one a second
+        self.rate = None
+        self.last_line = time.time()
+
+    def phase(self, step: int) -> str:
+        return next((name for name, end in self.phases.items() if step < end), list(self.phases)[-1])
+
+    def eta(self, step: int):
+        """Seconds left, or None while the phase has no rate yet or is the (fast, short) first one."""
+        if not self.rate or self.phase(step) == next(iter(self.phases)):
+            return None
+        return (self.total - step) / self.rate
+
+    def status(self, step: int, last_eval: float, feedback: int) -> str:
+        rate = "-" if self.rate is None else f"{self.rate:.1f}"
+        text = f"{self.phase(step)} {rate} steps/s eta={clock(self.eta(step))} eval=" + \
+            ("-" if math.isnan(last_eval) else f"{last_eval:.1f}")
+        return text + (f" feedback={feedback}/{self.max_feedback}" if self.max_feedback else "")
+
+    def tick(self, step: int, last_eval: float, feedback: int) -> None:
+        """Once per env step, after `step` steps."""
+        self.bar.update(1)
+        now = time.time()
+        if self.samples and now - self.samples[-1][0] < 1.0:
+            return
+        if self.samples and self.phase(self.samples[-1][1]) != self.phase(step):
+            self.samples.clear()  # a new phase: its own rate
+            self.rate = None
+        self.samples.append((now, step))
+        while now - self.samples[0][0] > self.window:
+            self.samples.popleft()
+        (t0, s0) = self.samples[0]
+        if now > t0:
+            self.rate = (step - s0) / (now - t0)
+        status = self.status(step, last_eval, feedback)
+        self.bar.set_postfix_str(status, refresh=False)
+        if self.bar.disable and now - self.last_line >= self.every:
+            self.last_line = now
+            print(f"step {step}/{self.total} {status}", flush=True)
+
+    def line(self, text: str) -> None:
+        if self.bar.disable:
+            print(text, flush=True)
+        else:
+            self.bar.write(text)
+
+    def close(self) -> None:
+        self.bar.close()

@@ -1,6 +1,9 @@
 """Run directories: a pure function of the arguments, never overwritten by accident; atomic writes."""
+import dataclasses
 import json
+import math
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -24,7 +27,25 @@ def check_writable(path: Path) -> None:
         raise ValueError(f"cannot create output directory {path}: {probe} is not writable")
 
 
-IGNORED_FLAGS = ("resume", "overwrite", "checkpoint_every")  # flags that may change between a run and its resume
+# Flags that do not change a run's results: not part of its identity, free to change between a run and its resume
+# (another core count, a moved output directory, a longer checkpoint interval).
+IGNORED_FLAGS = ("resume", "overwrite", "checkpoint_every", "keep_checkpoints", "num_threads", "output_dir",
+                 "progress_every")
+MAX_SEED = 2**32 - 1 - 1_000_000  # dm_control seeds are 32-bit; the evaluation env uses seed + 1,000,000
+TAG = re.compile(r"[A-Za-z0-9._-]*")
+
+
+def check_flags(args) -> None:
+    """Raises ValueError, naming the flag, for what no script accepts: a NaN or infinite float, a seed outside
+    dm_control's range, a tag that would leave the output layout (letters, digits, '.', '_', '-'; no '..')."""
+    for field in dataclasses.fields(args):
+        value = getattr(args, field.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
+    if not 0 <= args.seed <= MAX_SEED:
+        raise ValueError(f"--seed must be in [0, {MAX_SEED}], got {args.seed}")
+    if not TAG.fullmatch(args.tag) or ".." in args.tag:
+        raise ValueError(f"--tag may hold only letters, digits, '.', '_' and '-' (and no '..'), got {args.tag!r}")
 
 
 def config_differences(path: Path, args: dict) -> list:

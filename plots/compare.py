@@ -17,8 +17,9 @@ runs/{env}/{variant}/feedback{N}/seed{S}/eval.csv; config.json, when present, na
                           the steps), steps to reach --threshold, the interquartile mean of the final returns
                           with a 95% bootstrap CI, and the percentage change of the final and max returns
                           against --baseline at the same budget
-Runs without evaluation rows or with unreadable files are skipped, each with its reason, so it works on a
-sweep that is still running. --reference CSV (columns env, label, step, return) adds dashed reference curves.
+Runs without evaluation rows or with unreadable files are skipped, each with its reason, and a cut-short
+last row is dropped with a note, so it works on a sweep that is still running; a path that does not exist is
+an error. --reference CSV (columns env, label, step, return) adds dashed reference curves.
 """
 import argparse
 import csv
@@ -76,15 +77,24 @@ def read_run(eval_csv: Path) -> Run:
             rows = list(csv.DictReader(f))
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise InputError(f"unreadable eval.csv ({err})")
+    if rows and not all(c in rows[0] for c in NEEDED):
+        raise InputError(f"eval.csv lacks columns {[c for c in NEEDED if c not in rows[0]]}")
+
+    def numbers(row):
+        try:
+            return [float(row[c]) for c in NEEDED]
+        except (TypeError, ValueError):  # a missing cell is None
+            return None
+
+    if rows and numbers(rows[-1]) is None:  # a run killed while writing it (or still writing it)
+        print(f"note: {eval_csv}: skipped its cut-short last row", file=sys.stderr)
+        rows = rows[:-1]
     if not rows:
         raise InputError("no evaluation rows yet")
-    missing = [c for c in NEEDED if c not in rows[0]]
-    if missing:
-        raise InputError(f"eval.csv lacks columns {missing}")
-    try:
-        step, ret, fb = (np.array([float(r[c]) for r in rows]) for c in NEEDED)
-    except ValueError as err:
-        raise InputError(f"non-numeric value in eval.csv ({err})")
+    values = [numbers(r) for r in rows]
+    if None in values:
+        raise InputError(f"non-numeric value in row {values.index(None) + 1} of eval.csv")
+    step, ret, fb = np.array(values).T
     env, variant, budget, seed = run_dir.parts[-4], run_dir.parts[-3], run_dir.parts[-2], run_dir.parts[-1]
     try:
         cfg = json.loads((run_dir / "config.json").read_text())
@@ -103,7 +113,9 @@ def discover(patterns) -> tuple:
     """(runs, skipped) from directories or glob patterns; skipped lists (path, reason)."""
     files, runs, skipped = [], [], []
     for pattern in patterns:
-        matches = sorted(glob.glob(pattern)) or [pattern]
+        matches = sorted(glob.glob(pattern))
+        if not matches:
+            raise InputError(f"{pattern}: no such file or directory (nor a glob pattern that matches one)")
         for m in map(Path, matches):
             if m.is_file() and m.name == "eval.csv":
                 files.append(m)
@@ -349,7 +361,12 @@ def main(argv=None) -> int:
         groups = {}
         for r in runs:
             groups.setdefault((r.env, r.variant, r.budget), []).append(r)
-        opts.out.mkdir(parents=True, exist_ok=True)
+        if opts.out.exists() and not opts.out.is_dir():
+            raise InputError(f"--out {opts.out} is a file: give a directory for the figures and tables")
+        try:
+            opts.out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"cannot create --out {opts.out}: {err.strerror}")
         written = []
         for env in sorted({r.env for r in runs}):
             written += plot_env(env, groups, opts, references)

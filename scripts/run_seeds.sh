@@ -8,6 +8,8 @@
 #
 # Every other option is scripts/sweep.py's (envs, variants, budgets, seeds, output dir). Each run's output
 # goes to <output-dir>/logs/<cell>.log. The exit status is non-zero if any run failed.
+# Runs use the `python` on PATH (activate the project's virtual environment first), or $PYTHON:
+#   PYTHON=.venv/bin/python scripts/run_seeds.sh --jobs 2 --seeds 1 2 3
 set -uo pipefail
 cd "$(dirname "$0")/.."
 jobs=1 dry=0 args=()

@@ -72,7 +72,7 @@ SLURM = """#!/bin/bash
 #SBATCH --time={time}
 #SBATCH --cpus-per-task={cpus}
 #SBATCH --mem={mem}
-#SBATCH --output={output_dir}/logs/slurm_%A_%a.out
+#SBATCH --output={logs}/slurm_%A_%a.out
 #SBATCH --open-mode=append
 {extra_sbatch}
 # One array task per cell. USR1 (sent {signal_seconds} s before the time limit, to the srun step) makes the
@@ -96,12 +96,14 @@ exit "$status"
 
 
 def slurm_script(cell_list, opts, extra) -> str:
+    logs = ROOT / opts.output_dir / "logs"  # the runs' output dir is relative to the repo (the script cd's there)
+    logs.mkdir(parents=True, exist_ok=True)  # Slurm opens --output before the script runs: the folder must exist
     lines = "\n".join(f"  \"{c.env} {script(c)} {c.budget} {c.seed}\"  # {i}" for i, c in enumerate(cell_list))
     extra_sbatch = "\n".join(f"#SBATCH {x}" for x in opts.sbatch) + ("\n#SBATCH --gpus=%d" % opts.gpus if opts.gpus else "")
     return SLURM.format(invocation=" ".join(shlex.quote(a) for a in sys.argv), name=opts.job_name,
                         last=len(cell_list) - 1, throttle=f"%{opts.max_parallel}" if opts.max_parallel else "",
                         signal_seconds=opts.signal_seconds, time=opts.time, cpus=opts.cpus, mem=opts.mem,
-                        output_dir=shlex.quote(opts.output_dir), extra_sbatch=extra_sbatch, cells=lines,
+                        output_dir=shlex.quote(opts.output_dir), logs=shlex.quote(str(logs)), extra_sbatch=extra_sbatch, cells=lines,
                         root=shlex.quote(str(ROOT)), extra=" ".join(shlex.quote(a) for a in extra),
                         preempted=EXIT_PREEMPTED)
 

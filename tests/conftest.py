@@ -34,6 +34,9 @@ def small_runs(tmp_path_factory) -> list:
     dirs = []
     for i in range(2):
         out = tmp_path_factory.mktemp(f"small{i}")
-        run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out))
+        progress = ["--progress-every", "0"] if i == 0 else []  # not part of the run's identity: same run either way
+        proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, *progress,
+                          "--output-dir", str(out))
+        (out / "stdout.txt").write_text(proc.stdout)
         dirs.append(out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7")
     return dirs

@@ -80,3 +80,31 @@ def test_preference_buffer_appends():
     prefs.add(np.ones((4, 2, 3)), np.zeros((4, 2, 3)), np.array([0, 1, -1, 1]))
     prefs.add(np.ones((2, 2, 3)), np.zeros((2, 2, 3)), np.array([1, 1]))
     assert prefs.size == 6 and prefs.label[:6].tolist() == [0, 1, -1, 1, 1, 1]
+
+
+def checkpoint_bytes(tmp_path, name, state) -> int:
+    from common import checkpoint
+
+    (tmp_path / name).mkdir()
+    return checkpoint.save(tmp_path / name, state)
+
+
+def test_a_checkpoint_grows_with_the_steps_taken_not_the_capacity(tmp_path):
+    """On the CPU buffer[:n].cpu() is a view and torch.save would write the whole capacity."""
+    rng = np.random.default_rng(0)
+    small, large = (filled_buffer(capacity, 40, rng) for capacity in (50, 500_000))
+    prefs = pu.PreferenceBuffer(1000, 50, 5, CPU)
+    prefs.add(np.ones((3, 50, 5), np.float32), np.zeros((3, 50, 5), np.float32), np.array([0, 1, 0]))
+    pools = [make_pool(1, horizon=100), make_pool(100, horizon=100)]
+    sizes = [checkpoint_bytes(tmp_path, f"{i}", dict(buffer=b.state_dict(), prefs=prefs.state_dict(),
+                                                       pool=pools[0].state_dict()))
+             for i, b in enumerate((small, large))]
+    assert sizes[1] == sizes[0] < 40_000  # 40 transitions, 3 pairs and two pool slots: kilobytes, whatever the capacity
+    full_pool = checkpoint_bytes(tmp_path, "full", dict(pool=pools[1].state_dict()))
+    assert full_pool > 30 * checkpoint_bytes(tmp_path, "one", dict(pool=pools[0].state_dict()))
+    restored = pu.QueryPool(100, 100, 2, 1)
+    restored.load_state_dict(pools[0].state_dict())
+    assert np.array_equal(restored.inputs, pools[0].inputs) and restored.complete == pools[0].complete == 1
+    other = pu.ReplayBuffer(500_000, 3, 2, CPU)
+    other.load_state_dict(large.state_dict())
+    assert torch.equal(other.obs[:40], large.obs[:40]) and torch.equal(other.next_obs[:40], large.next_obs[:40])

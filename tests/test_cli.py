@@ -59,18 +59,47 @@ BAD = [
     (["--num-unsup-steps", "600000"], "must come before --num-train-steps"),
     (["--teacher-eps-mistake", "1.5"], "--teacher-eps-mistake must be in [0, 1]"),
     (["--reward-lr", "0"], "--reward-lr must be positive"),
+    (["--teacher-beta", "nan"], "--teacher-beta must be a finite number, got nan"),
+    (["--teacher-gamma", "inf"], "--teacher-gamma must be a finite number, got inf"),
+    (["--critic-lr", "-inf"], "--critic-lr must be a finite number, got -inf"),
+    (["--tag", "../../../escape"], "--tag may hold only letters, digits"),
+    (["--tag", "a/b"], "--tag may hold only letters, digits"),
+    (["--tag", "x..y"], "--tag may hold only letters, digits"),
+    (["--seed", "-1"], "--seed must be in [0, "),
+    (["--seed", str(2**32)], "--seed must be in [0, "),
+    (["--replay-buffer-capacity", "999"], "--replay-buffer-capacity 999 is smaller than one episode (1000 steps)"),
 ]
+CLUSTERING_BAD = [
+    (["--tol", "nan"], "--tol must be a finite number, got nan"),
+    (["--n-clusters", "1001"], "--n-clusters 1001 is above the 1000 candidates of a session"),
+]
+
+
+def assert_one_line_error(mod, argv, message, out, capsys):
+    with pytest.raises(SystemExit) as exc:
+        mod.main(tyro.cli(mod.Args, args=[*argv, "--output-dir", str(out)]))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"{mod.VARIANT}.py: error:") and message in err[0], err
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("argv,message", BAD, ids=[m for _, m in BAD])
 def test_bad_input_fails_with_one_line_before_writing_anything(argv, message, tmp_path, capsys):
-    out = tmp_path / "runs"
-    with pytest.raises(SystemExit) as exc:
-        pu.main(tyro.cli(pu.Args, args=[*argv, "--output-dir", str(out)]))
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("pebble_uniform.py: error:") and message in err[0], err
-    assert not out.exists()
+    assert_one_line_error(pu, argv, message, tmp_path / "runs", capsys)
+
+
+@pytest.mark.parametrize("script", ["pebble_minmax_kmeans", "pebble_fixed_centroids"])
+@pytest.mark.parametrize("argv,message", CLUSTERING_BAD, ids=[m for _, m in CLUSTERING_BAD])
+def test_bad_clustering_input_fails_with_one_line(script, argv, message, tmp_path, capsys):
+    assert_one_line_error(__import__(script), argv, message, tmp_path / "runs", capsys)
+
+
+def test_sac_true_reward_rejects_the_same_bad_input(tmp_path, capsys):
+    import sac_true_reward
+
+    for argv, message in BAD[-7:]:  # from --critic-lr on: the flags it has
+        assert_one_line_error(sac_true_reward, argv, message, tmp_path / "runs", capsys)
 
 
 def test_unwritable_output_dirs(tmp_path, capsys):

@@ -19,6 +19,7 @@ def test_files_columns_and_schedule(small_runs):
     names = {p.name for p in run.iterdir()}
     assert {"config.json", "train.csv", "eval.csv", "sessions.csv", "DONE", "model_final.pt", "tb"} <= names
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
+    assert not any(p.name.startswith("checkpoint") for p in run.iterdir())  # deleted once DONE is written
     train, evals, sessions = (read_csv(run / f) for f in ("train.csv", "eval.csv", "sessions.csv"))
     assert BPREF_TRAIN_COLUMNS | {"sps"} <= set(train[0])
     assert {"step", "episode", "episode_reward", "total_feedback", "labeled_feedback", "wall_time"} <= set(evals[0])

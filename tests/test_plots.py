@@ -145,6 +145,8 @@ def test_a_real_small_run_renders_end_to_end(small_runs, tmp_path):
     ("no rows", "no usable run"),
     ("missing columns", "no usable run"),
     ("bad reference", "lacks columns"),
+    ("missing path", "does-not-exist: no such file or directory"),
+    ("out is a file", "is a file: give a directory"),
 ])
 def test_bad_input_is_a_one_line_error(tmp_path, capsys, case, message):
     root = tmp_path / "runs"
@@ -159,6 +161,12 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, case, message):
         make_run(root, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
         (tmp_path / "ref.csv").write_text("step,value\n0,1\n")
         argv += ["--reference", str(tmp_path / "ref.csv")]
+    elif case == "missing path":  # beside a valid run: named, not dropped
+        make_run(root, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
+        argv.insert(1, str(tmp_path / "does-not-exist"))
+    elif case == "out is a file":
+        make_run(root, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
+        (tmp_path / "fig").write_text("not a folder")
     assert compare.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("compare.py: error:") and message in err[-1]
@@ -171,3 +179,14 @@ def test_partial_sweeps_plot_what_is_there_and_say_what_was_skipped(tmp_path, ca
     make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 2, [], [])  # just started
     assert compare.main([str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
     assert "skipped" in capsys.readouterr().err and (tmp_path / "fig" / "walker_walk_curves.png").exists()
+
+
+def test_a_cut_short_last_row_is_skipped_with_a_note(tmp_path, capsys):
+    d = make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
+    with open(d / "eval.csv", "a") as f:
+        f.write("20,0,3")  # killed mid-row: the row ends after three cells
+    run, = runs_of(tmp_path)
+    assert list(run.step) == [0, 10] and list(run.ret) == [1, 2]
+    assert "skipped its cut-short last row" in capsys.readouterr().err
+    (d / "eval.csv").write_text((d / "eval.csv").read_text().replace("10,0,2", "10,0,x"))
+    assert runs_of(tmp_path) == []  # a bad row that is not the last: the run is skipped, with its reason

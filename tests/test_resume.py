@@ -1,5 +1,6 @@
 """Never lose a run: killed at arbitrary points and resumed, a run ends exactly as if never stopped."""
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -94,13 +95,36 @@ def test_a_run_with_other_flags_is_never_resumed_into(small_runs):
     assert proc.returncode == 2 and len(err) == 1 and "holds a run with other flags (teacher_beta)" in err[0]
 
 
+def test_settings_that_do_not_change_results_are_not_part_of_a_runs_identity(small_runs, tmp_path):
+    """Threads, checkpoint interval, progress lines, keep-checkpoints, resume mode and a moved output dir."""
+    moved = tmp_path / "moved"
+    shutil.copytree(small_runs[0].parents[3], moved)
+    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(moved),
+                      "--num-threads", "1", "--checkpoint-every", "7", "--progress-every", "5", "--keep-checkpoints")
+    assert "holds a finished run (DONE); nothing to do" in proc.stderr
+
+
+def test_an_unreadable_checkpoint_without_a_previous_one_says_what_to_do(small_runs, tmp_path):
+    run = tmp_path.joinpath(*RUN)
+    shutil.copytree(small_runs[0], run)
+    (run / "DONE").unlink()
+    (run / "checkpoint.pt").write_bytes(b"")  # empty: a disk that filled up
+    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir",
+                      str(tmp_path), check=False)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1, err
+    assert "no readable checkpoint" in err[0] and "checkpoint.pt is unreadable" in err[0] and "--overwrite" in err[0]
+    assert (run / "eval.csv").read_text() == (small_runs[0] / "eval.csv").read_text()  # nothing touched
+
+
 def test_sac_true_reward_resumes_exactly_too(tmp_path):
     flags = list(SMALL_FLAGS)
     for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):
         i = flags.index(flag)
         del flags[i:i + 2]
     cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--seed", "3", *flags, "--checkpoint-every", "300"]
-    subprocess.run([*cmd, "--output-dir", str(tmp_path / "a")], cwd=ROOT, check=True, capture_output=True)
+    subprocess.run([*cmd, "--output-dir", str(tmp_path / "a"), "--keep-checkpoints"], cwd=ROOT, check=True,
+                   capture_output=True)
     proc = subprocess.Popen([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     time.sleep(7)
@@ -109,6 +133,8 @@ def test_sac_true_reward_resumes_exactly_too(tmp_path):
     resumed = subprocess.run([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, capture_output=True, text=True)
     assert resumed.returncode == 0 and "resuming" in resumed.stderr, resumed.stderr[-2000:]
     a, b = (tmp_path / x / "walker_walk" / "sac_true_reward" / "feedback0" / "seed3" for x in "ab")
+    assert (a / "checkpoint.pt").exists() and (a / "checkpoint.prev.pt").exists()  # --keep-checkpoints
+    assert not any(p.name.startswith("checkpoint") for p in b.iterdir())  # deleted once DONE is written
     for name in ("train.csv", "eval.csv"):
         assert strip_timing(read_csv(a / name)) == strip_timing(read_csv(b / name)), name
     wa, wb = (torch.load(d / "model_final.pt") for d in (a, b))

@@ -117,6 +117,44 @@ def test_bf16_update_stays_close_to_fp32():
     assert losses["bf16"] == pytest.approx(losses["fp32"], rel=0.05)
 
 
+def test_bf16_keeps_a_td_error_of_one_hundredth_at_q_near_100():
+    """bf16 rounds 100.3 to 100.5 (8-bit mantissa); the heads, the TD target and the loss stay fp32, so a TD
+    error of 0.01 reaches the critic loss and its gradient exactly as in fp32."""
+    agent, args = make_agent(precision="bf16", discount=0.0)  # discount 0: the TD target is the reward
+    with torch.no_grad():
+        for q in (agent.critic.q1, agent.critic.q2):
+            q[-1].weight.zero_()  # Q = the last bias, whatever the (bf16) hidden layers compute
+            q[-1].bias.fill_(100.3)
+    obs, act, _, next_obs, not_done = batch()
+    reward = torch.full((len(obs), 1), 100.31)
+    q1, _ = agent.critic(obs, act)
+    with agent.autocast:
+        q1_autocast, _ = agent.critic(obs, act)
+    assert q1.dtype == q1_autocast.dtype == torch.float32 and torch.allclose(q1_autocast, torch.tensor(100.3))
+    loss = agent.update(obs, act, reward, next_obs, not_done, update_target=False)["critic_loss"].item()
+    assert loss == pytest.approx(2 * 0.01 ** 2, rel=5e-3)  # one MSE per Q head (fp32 holds 100.31 - 100.3 to 1e-3)
+    for q in (agent.critic.q1, agent.critic.q2):
+        assert q[-1].bias.grad.item() == pytest.approx(2 * -0.01, rel=5e-3)  # d/db mean((b - y)^2) = 2(b - y)
+
+
+def test_bf16_actor_and_reward_heads_are_fp32():
+    import pebble_uniform as pu_
+
+    agent, args = make_agent(precision="bf16")
+    with torch.no_grad():
+        agent.actor.net[-1].weight.zero_()
+        agent.actor.net[-1].bias.fill_(0.3001)  # bf16 would give 0.30078125
+        with agent.autocast:
+            mu, _ = agent.actor(torch.randn(4, OBS))
+    assert mu.dtype == torch.float32 and torch.allclose(mu, torch.tensor(0.3001), rtol=0, atol=1e-7)
+    model = pu_.RewardEnsemble(OBS + ACT, args, torch.device("cpu"))
+    with torch.no_grad():
+        for m in model.members:
+            m[-2].weight.zero_()
+            m[-2].bias.fill_(0.1001)
+    assert torch.allclose(model.predict(torch.randn(4, OBS + ACT)), torch.tanh(torch.tensor(0.1001)), rtol=0, atol=1e-7)
+
+
 def test_act_is_in_range_and_deterministic_when_asked():
     agent, _ = make_agent()
     obs = np.random.default_rng(0).normal(size=OBS).astype(np.float32)

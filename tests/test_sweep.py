@@ -36,6 +36,12 @@ def test_unknown_variants_are_refused():
     assert proc.returncode == 2 and "unknown variants ['kmeans']" in proc.stderr
 
 
+def test_the_slurm_script_writes_its_logs_to_a_folder_that_exists(tmp_path, capsys):
+    out = tmp_path / "fresh-clone-runs"
+    sweep.main(["slurm", "--seeds", "1", "--output-dir", str(out)])
+    assert f"#SBATCH --output={out / 'logs'}/slurm_%A_%a.out" in capsys.readouterr().out and (out / "logs").is_dir()
+
+
 def run_seeds(*args):
     return subprocess.run(["bash", "scripts/run_seeds.sh", *args], cwd=ROOT, capture_output=True, text=True,
                           env=ENV, timeout=600)
@@ -124,7 +130,7 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
                           "--output-dir", str(out), "--cpus", str(os.cpu_count()), "--mem", "1G", "--time", "10:00", "--",
                           *SMALL_FLAGS, "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
     script.write_text(gen.stdout)
-    (out / "logs").mkdir(parents=True)
+    assert (out / "logs").is_dir()  # made by sweep.py: Slurm needs the --output folder before the task starts
     job = subprocess.run(["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True,
                          check=True).stdout.strip()
     first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
