@@ -213,6 +213,18 @@ def resolve(args: Args) -> Args:
     return args
 
 
+def session_schedule(args: Args) -> list:
+    """(step, queries) of every feedback session the run will hold: the first at num_seed_steps + num_unsup_steps
+    (never clipped), then every num_interact steps while the budget lasts, the last one clipped to what is left."""
+    step, total = args.num_seed_steps + args.num_unsup_steps, args.reward_batch
+    sessions = [(step, args.reward_batch)]
+    while total < args.max_feedback and step + args.num_interact < args.num_train_steps:
+        step += args.num_interact
+        sessions.append((step, min(args.reward_batch, args.max_feedback - total)))
+        total += sessions[-1][1]
+    return sessions
+
+
 def validate(args: Args, episode_length: int) -> None:
     """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
     for name in ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch",
@@ -968,10 +980,16 @@ def main(args: Args) -> dict:
     rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    schedule = session_schedule(args)
     config = dict(dataclasses.asdict(args), variant=variant, run_dir=str(run_dir), device=str(device),
                   episode_length=episode_length, python=platform.python_version(), torch=torch.__version__,
-                  threads=torch.get_num_threads())
+                  threads=torch.get_num_threads(), sessions=len(schedule), session_steps=[s for s, _ in schedule],
+                  session_queries=[n for _, n in schedule])
     print(json.dumps(config, indent=2))
+    asked = sum(n for _, n in schedule)
+    if asked < args.max_feedback:
+        print(f"warning: only {len(schedule)} feedback sessions fit before --num-train-steps {args.num_train_steps}: "
+              f"{asked} of the {args.max_feedback} queries of --max-feedback will be asked", file=sys.stderr)
     if saved is None:
         if plan == "restart":
             print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)

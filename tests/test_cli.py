@@ -46,6 +46,17 @@ def test_other_envs_take_bpref_yaml_defaults():
     assert a.reward_batch == 140
 
 
+@pytest.mark.parametrize("argv,steps,queries", [
+    # spec 2.4's table (BPref's scripts), then the yaml defaults' clipped last session and a budget that runs out of steps
+    (["--env", "walker_walk", "--max-feedback", "500"], range(10_000, 190_001, 20_000), [50] * 10),
+    (["--env", "quadruped_walk", "--max-feedback", "2000"], range(10_000, 280_001, 30_000), [200] * 10),
+    (["--env", "cheetah_run", "--reward-batch", "128"], range(6000, 56_001, 5000), [128] * 10 + [120]),
+    (["--env", "walker_walk", "--num-train-steps", "50001"], [10_000, 30_000, 50_000], [100] * 3),
+])
+def test_the_session_schedule(argv, steps, queries):
+    assert pu.session_schedule(parse(*argv)) == list(zip(steps, queries))
+
+
 BAD = [
     (["--env", "walker_run_fast"], "unknown env"),
     (["--num-train-steps", "0"], "--num-train-steps must be positive"),
@@ -125,3 +136,9 @@ def test_cli_exit_code_and_foreign_directories_are_never_overwritten(tmp_path):
 
 def test_readme_documents_the_small_flag_set_the_tests_use():
     assert " ".join(SMALL_FLAGS) in " ".join((ROOT / "README.md").read_text().split())
+
+
+def test_a_budget_the_steps_cannot_spend_is_announced(tmp_path):
+    proc = run_script("pebble_uniform.py", *SMALL_FLAGS, "--num-train-steps", "2100", "--output-dir", str(tmp_path))
+    assert ("warning: only 2 feedback sessions fit before --num-train-steps 2100: 20 of the 30 queries of "
+            "--max-feedback will be asked") in proc.stderr

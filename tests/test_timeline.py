@@ -12,6 +12,7 @@ pseudocode of train_PEBBLE.py (BPref, lines 168-224 of its loop), written indepe
 uses it to check that deliberate breaks of the schedule make this test fail.
 """
 import importlib.util
+import json
 import os
 import signal
 from pathlib import Path
@@ -305,6 +306,9 @@ def test_the_counters(observed):
         return
     sessions = read_csv(run / "sessions.csv")
     steps = [e[0] for e in bpref_timeline(True) if e[1] == "queries"]
+    config = json.loads((run / "config.json").read_text())  # the schedule the run said it would follow
+    assert config["sessions"] == 3 and [config["session_steps"], config["session_queries"]] == [
+        [int(r["step"]) for r in sessions], [int(r["queries"]) for r in sessions]]
     assert [int(r["step"]) for r in sessions] == steps == [1500, 2000, 2500]
     assert [int(r["session"]) for r in sessions] == [1, 2, 3] and summary["sessions"] == 3
     assert [int(r["queries"]) for r in sessions] == [10, 10, 5] == [int(r["labeled"]) for r in sessions]
