@@ -3,8 +3,8 @@
     python pebble_fixed_centroids.py --env quadruped_walk --max-feedback 1000 --seed 3
 
 The dissertation's first clustering sampler: every feedback session after the first (always uniform)
-draws large_batch * reward_batch candidate pairs, flattens each pair (both segments), z-scores the
-features, projects them onto a fixed 50 principal components, and makes 5 attempts of: k-means++
+draws large_batch * reward_batch candidate pairs, flattens each candidate's first segment (--cluster-features
+first, the literal reading; pair: both segments), z-scores the features, projects them onto a fixed 50 principal components, and makes 5 attempts of: k-means++
 initialisation with k = 2, every point assigned once to its nearest centre by Manhattan distance, the
 centres never updated (--max-iter 0). The attempt with the best silhouette score (Manhattan) is kept and
 an equal share of reward_batch is drawn at random from each cluster (a cluster too small for its share
@@ -42,21 +42,24 @@ from common.seeding import seed_everything
 from common.teacher import EQUAL, Teacher
 
 
-# Values the dissertation's section 4.1 commands give (BPref's scripts); other envs use BPref's yaml defaults.
+# Values the dissertation's section 4.1 commands give (BPref's scripts): "as the experiments progress only the
+# max_feedback parameter was changed", so reward_batch stays 100 whatever the budget (500 labels: 5 sessions).
+# Other envs use BPref's yaml defaults.
 PRESETS = {
     "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_interact=20_000,
-                        max_feedback=1000, reward_update=50, num_unsup_steps=9000),
+                        max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
     "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=30_000,
-                           max_feedback=1000, reward_update=50, num_unsup_steps=9000),
+                           max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
 }
 YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
                      max_feedback=1400, reward_update=200, num_unsup_steps=5000)
 
 
-def preset(name: str, derived: str = ""):
-    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value."""
-    hint = derived or ", ".join([f"{env} {values[name]}" for env, values in PRESETS.items()]
-                                + [f"other tasks {YAML_DEFAULTS[name]}"])
+def preset(name: str, other: str = ""):
+    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value and
+    the other tasks' default (`other` where that is derived from other flags)."""
+    values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
+    hint = ", ".join(values + [f"other tasks {other or YAML_DEFAULTS[name]}"]) if values else other
     return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
                          help_behavior_hint=f"(default: {hint})")
 
@@ -78,7 +81,8 @@ class Args:
     max_feedback: Annotated[Optional[int], preset("max_feedback")] = None
     """query budget: total number of queries asked, skipped ones included"""
     reward_batch: Annotated[Optional[int], preset("reward_batch", "max_feedback // 10")] = None
-    """queries per feedback session (ten sessions by default)"""
+    """queries per feedback session; BPref's scripts scale it with the budget (max_feedback // 10, ten sessions):
+    --reward-batch 50 for 500 labels"""
     reward_update: Annotated[Optional[int], preset("reward_update")] = None
     """maximum reward-training epochs per session, early stop at 97% training accuracy"""
     reward_lr: float = 3e-4
@@ -156,8 +160,9 @@ class Args:
     progress_every: float = 300.0
     """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
     # ============================== VARIANT ARGS: begin ==============================
-    ensemble: Literal["pebble", "diverse"] = "diverse"
-    """reward ensemble: pebble (identical members) or diverse (the dissertation's three architectures)"""
+    ensemble: Literal["pebble", "diverse", "diverse-literal"] = "diverse"
+    """reward ensemble: pebble (identical members), diverse (the dissertation's three architectures, corrected) or
+    diverse-literal (its figure 17 as written: nets 2 and 3 linear, dropout also on when predicting)"""
     n_clusters: int = 2
     """k of k-means"""
     init: Literal["random", "kmeans++", "minmax"] = "kmeans++"
@@ -180,6 +185,9 @@ class Args:
     """maximum centre updates per k-means run (0: assign once to the initial centres)"""
     tol: float = 1e-5
     """stop when the centres move by at most this much (Frobenius norm)"""
+    cluster_features: Literal["first", "pair"] = "first"
+    """what is clustered: first, each candidate's first segment (the dissertation's count of 4500 features is one
+    quadruped segment, 50 x 90; the pair is kept by index); pair, both segments concatenated"""
     # ============================== VARIANT ARGS: end ================================
 
 
@@ -227,7 +235,8 @@ def validate(args: Args, episode_length: int) -> None:
     if args.reward_batch <= 0:
         raise ValueError(f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)")
     if args.reward_batch > args.max_feedback:
-        raise ValueError(f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback}")
+        raise ValueError(f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback} (the first "
+                         f"session asks reward_batch queries: give a smaller --reward-batch)")
     if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
         raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
     if not 0 < args.teacher_gamma <= 1:
@@ -510,15 +519,19 @@ def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: A
 # ----------------------------------------------------------------------------------------------
 REWARD_HIDDEN, REWARD_DEPTH = 256, 3
 # Member architectures, cycled over the ensemble. The dissertation's listing (fig. 17) leaves its second and third
-# nets without a nonlinearity, which makes them linear models; here the activation stands between their layers.
-ENSEMBLES = {"pebble": ("leaky_relu",), "diverse": ("weight_norm_prelu", "dropout", "deep")}
+# nets without a nonlinearity, which makes them linear models: "diverse" puts the activation between their layers
+# (the corrected reading), "diverse-literal" builds the listing as written.
+ENSEMBLES = {"pebble": ("leaky_relu",), "diverse": ("weight_norm_prelu", "dropout", "deep"),
+             "diverse-literal": ("weight_norm_prelu", "dropout_linear", "deep_linear")}
 
 
 def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
     layers, d = [], in_dim
-    for _ in range(REWARD_DEPTH * (3 if arch == "deep" else 1)):
+    for _ in range(REWARD_DEPTH * (3 if arch.startswith("deep") else 1)):
         if arch == "weight_norm_prelu":
             layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), nn.PReLU()]
+        elif arch.endswith("_linear"):  # the listing as written: no nonlinearity between the layers
+            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([nn.Dropout(0.2)] if arch == "dropout_linear" else [])
         else:
             layers += [nn.Linear(d, REWARD_HIDDEN), nn.LeakyReLU()]
             if arch == "dropout":
@@ -535,6 +548,8 @@ class RewardEnsemble(nn.Module):
         self.members = nn.ModuleList(reward_member(in_dim, archs[i % len(archs)], args.activation)
                                      for i in range(args.ensemble_size)).to(device)
         self.device = device
+        # BPref's reward model never leaves train mode: the listing's dropout net was stochastic when it predicted
+        self.dropout_when_predicting = args.ensemble == "diverse-literal"
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
         self.opt = torch.optim.Adam(self.parameters(), lr=args.reward_lr)
 
@@ -545,15 +560,15 @@ class RewardEnsemble(nn.Module):
 
     @torch.inference_mode()
     def predict(self, x: torch.Tensor) -> torch.Tensor:
-        """r_hat(s, a): the mean of the members, in eval mode (no dropout)."""
-        self.eval()
+        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting."""
+        self.train(self.dropout_when_predicting)
         return self.member_rewards(x).mean(0)
 
     @torch.inference_mode()
     def segment_returns(self, sa: np.ndarray, chunk_rows: int = 10_000) -> np.ndarray:
         """Per-member predicted return of each segment: sa (n, H, D) -> (E, n). In chunks of about chunk_rows
         (s, a) rows: on CPU one 100k-row pass is about 1.6x slower than ten of 10k rows."""
-        self.eval()
+        self.train(self.dropout_when_predicting)
         step = max(1, chunk_rows // max(1, sa.shape[1]))
         chunks = [torch.as_tensor(sa[i:i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
         return torch.cat([self.member_rewards(x).sum(-1) for x in chunks], 1).cpu().numpy()
@@ -886,11 +901,13 @@ def cluster_select(features: np.ndarray, n: int, args: Args, rng) -> np.ndarray:
                                            args.distance, rng) for j in range(k)])
 
 
-def select_queries(pool: QueryPool, model: RewardEnsemble, n: int, args: Args, rng) -> Queries:
+def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuffer, n: int, args: Args,
+                   rng) -> Queries:
     """Diverse Minmax KMeans: cluster large_batch * n uniform candidate pairs, pick n of them (docstring above)."""
     candidates = sample_uniform(pool, n * args.large_batch, args, rng)
-    features = np.concatenate([candidates.sa1.reshape(len(candidates.sa1), -1),
-                               candidates.sa2.reshape(len(candidates.sa2), -1)], axis=1)
+    first = candidates.sa1.reshape(len(candidates.sa1), -1)
+    features = first if args.cluster_features == "first" else np.concatenate(
+        [first, candidates.sa2.reshape(len(candidates.sa2), -1)], axis=1)
     chosen = cluster_select(features, n, args, rng)
     return Queries(*(part[chosen] for part in candidates))
 # ==================================== VARIANT: QUERY SELECTION: end ======================================
@@ -1061,7 +1078,7 @@ def main(args: Args) -> dict:
         if first:  # the first session is always uniform (BPref)
             queries = sample_uniform(pool, n, args, rngs["queries"])
         else:
-            queries = select_queries(pool, reward_model, n, args, rngs["queries"])
+            queries = select_queries(pool, reward_model, prefs, n, args, rngs["queries"])
         t1 = time.time()
         kept, labels = teacher.label(queries.r1, queries.r2, rngs["queries"])
         prefs.add(queries.sa1[kept], queries.sa2[kept], labels)

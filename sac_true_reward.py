@@ -45,10 +45,11 @@ PRESETS = {
 YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000)
 
 
-def preset(name: str, derived: str = ""):
-    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value."""
-    hint = derived or ", ".join([f"{env} {values[name]}" for env, values in PRESETS.items()]
-                                + [f"other tasks {YAML_DEFAULTS[name]}"])
+def preset(name: str, other: str = ""):
+    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value and
+    the other tasks' default (`other` where that is derived from other flags)."""
+    values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
+    hint = ", ".join(values + [f"other tasks {other or YAML_DEFAULTS[name]}"]) if values else other
     return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
                          help_behavior_hint=f"(default: {hint})")
 

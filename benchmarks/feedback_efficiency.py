@@ -55,7 +55,7 @@ from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
 
-SELECTORS = ["uniform", "disagreement", "entropy", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
+SELECTORS = ["uniform", "disagreement", "entropy", "kcenter", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
 CPU = torch.device("cpu")
 FULL = dict(steps=30000, hidden=256, batch=256, snapshots=6, episodes=5, seed_steps=1000, unsup=2000)
 QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_steps=500, unsup=1000)
@@ -227,7 +227,7 @@ def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None,
         if session == 0:
             queries = module.sample_uniform(pool, n, args, rng)
         else:
-            queries = module.select_queries(pool, model, n, args, rng)
+            queries = module.select_queries(pool, model, prefs, n, args, rng)
         select_time = time.perf_counter() - t
         kept, labels = teacher.label(queries.r1, queries.r2, rng)
         prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
@@ -249,7 +249,7 @@ def report(results: dict, out: Path, selectors, budgets) -> str:
 
     envs = sorted({k[0] for k in results})
     fig, axes = plt.subplots(len(envs), len(budgets), figsize=(5.5 * len(budgets), 4 * len(envs)), squeeze=False)
-    colours = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#8c564b", "#2ca02c", "#d62728")))
+    colours = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728")))
     lines = []
     for i, env in enumerate(envs):
         top = max(budgets)

@@ -25,7 +25,7 @@ import torch  # noqa: E402
 
 from common.env import DMCEnv  # noqa: E402
 
-SELECTORS = ["uniform", "disagreement", "entropy", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
+SELECTORS = ["uniform", "disagreement", "entropy", "kcenter", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
 
 
 def rollout_pool(module, env_name: str, episodes: int, seed: int = 0):
@@ -76,7 +76,10 @@ def bench(env_name: str, reps: int, episodes: int) -> list:
         args = mod.resolve(mod.Args(env=env_name))
         model = mod.RewardEnsemble(dim, args, torch.device("cpu"))
         rng = np.random.default_rng(0)
-        t = median_time(lambda: mod.select_queries(pool, model, args.reward_batch, args, rng), reps)
+        prefs = mod.PreferenceBuffer(args.max_feedback, args.segment, dim, torch.device("cpu"))
+        first = mod.sample_uniform(pool, args.reward_batch, args, rng)  # the first session's labels (k-center's reference)
+        prefs.add(first.sa1, first.sa2, np.zeros(args.reward_batch, dtype=np.int64))
+        t = median_time(lambda: mod.select_queries(pool, model, prefs, args.reward_batch, args, rng), reps)
         rows.append((env_name, f"pebble_{name}.select_queries (100 of 1000)", t))
     mm = importlib.import_module("pebble_minmax_kmeans")
     args = mm.resolve(mm.Args(env=env_name))

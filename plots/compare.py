@@ -34,7 +34,7 @@ import numpy as np
 
 NEEDED = ("step", "episode_reward", "total_feedback")
 KNOWN_VARIANTS = ("pebble_uniform", "pebble_minmax_kmeans", "pebble_fixed_centroids", "pebble_extreme_disagreement",
-                  "pebble_disagreement", "pebble_entropy", "sac_true_reward")
+                  "pebble_disagreement", "pebble_entropy", "sac_true_reward", "pebble_kcenter")
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#111111", "#e377c2", "#17becf",
            "#bcbd22", "#7f7f7f")
 BUDGET_STYLES = ("-", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))

@@ -97,7 +97,7 @@ MUTANTS = {
     "first_session_selected": (
         "the first session uses the variant's selector",
         "queries = sample_uniform(pool, n, args, rngs[\"queries\"])",
-        "queries = select_queries(pool, reward_model, n, args, rngs[\"queries\"])"),
+        "queries = select_queries(pool, reward_model, prefs, n, args, rngs[\"queries\"])"),
     "interact_not_reset": (
         "the interaction counter is not reset after a later session",
         "                p.interact_count = 0\n", ""),

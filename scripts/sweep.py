@@ -129,7 +129,8 @@ def main(argv=None):
     p.add_argument("--job-name", default="cleanpebble")
     p.add_argument("--sbatch", action="append", default=[], help="slurm: extra #SBATCH line, e.g. --partition=gpu")
     opts = p.parse_args(argv)
-    known = {"uniform", "minmax_kmeans", "fixed_centroids", "extreme_disagreement", "disagreement", "entropy", SAC}
+    known = {"uniform", "minmax_kmeans", "fixed_centroids", "extreme_disagreement", "disagreement", "entropy", "kcenter",
+             SAC}
     unknown = sorted(set(opts.variants) - known)
     if unknown or any(b <= 0 for b in opts.budgets):
         p.error(f"unknown variants {unknown} (known: {sorted(known)})" if unknown else "budgets must be positive")

@@ -33,10 +33,11 @@ def test_presets_follow_the_dissertation_commands(env, lr, steps, interact):
     assert a.replay_buffer_capacity == steps and a.num_seed_steps == 1000 and a.segment == 50
 
 
-def test_given_flags_win_over_presets_and_budget_sets_ten_sessions():
+def test_given_flags_win_over_presets_and_the_budget_leaves_sessions_of_100():
+    """Dissertation 4.1: only max_feedback changes between experiments, so 500 labels are 5 sessions of 100."""
     a = parse("--env", "quadruped_walk", "--max-feedback", "500", "--actor-lr", "3e-4")
-    assert a.max_feedback == 500 and a.reward_batch == 50 and a.actor_lr == 3e-4 and a.critic_lr == 1e-4
-    assert parse("--max-feedback", "500", "--reward-batch", "30").reward_batch == 30
+    assert a.max_feedback == 500 and a.reward_batch == 100 and a.actor_lr == 3e-4 and a.critic_lr == 1e-4
+    assert parse("--max-feedback", "500", "--reward-batch", "50").reward_batch == 50  # BPref's scripts
 
 
 def test_other_envs_take_bpref_yaml_defaults():
@@ -47,9 +48,14 @@ def test_other_envs_take_bpref_yaml_defaults():
 
 
 @pytest.mark.parametrize("argv,steps,queries", [
-    # spec 2.4's table (BPref's scripts), then the yaml defaults' clipped last session and a budget that runs out of steps
-    (["--env", "walker_walk", "--max-feedback", "500"], range(10_000, 190_001, 20_000), [50] * 10),
-    (["--env", "quadruped_walk", "--max-feedback", "2000"], range(10_000, 280_001, 30_000), [200] * 10),
+    # the dissertation's protocol (sessions of 100), spec 2.4's table (BPref's scripts: budget / 10), the yaml
+    # defaults' clipped last session, and a budget that runs out of steps
+    (["--env", "walker_walk", "--max-feedback", "500"], range(10_000, 90_001, 20_000), [100] * 5),
+    (["--env", "quadruped_walk", "--max-feedback", "500"], range(10_000, 130_001, 30_000), [100] * 5),
+    (["--env", "quadruped_walk"], range(10_000, 280_001, 30_000), [100] * 10),
+    (["--env", "walker_walk", "--max-feedback", "500", "--reward-batch", "50"], range(10_000, 190_001, 20_000), [50] * 10),
+    (["--env", "quadruped_walk", "--max-feedback", "2000", "--reward-batch", "200"], range(10_000, 280_001, 30_000),
+     [200] * 10),
     (["--env", "cheetah_run", "--reward-batch", "128"], range(6000, 56_001, 5000), [128] * 10 + [120]),
     (["--env", "walker_walk", "--num-train-steps", "50001"], [10_000, 30_000, 50_000], [100] * 3),
 ])
@@ -65,7 +71,8 @@ BAD = [
     (["--num-seed-steps", "-1"], "--num-seed-steps must be >= 0"),
     (["--segment", "1000"], "--segment 1000 is longer than an episode"),
     (["--max-feedback", "100", "--reward-batch", "200"], "--reward-batch 200 is above --max-feedback 100"),
-    (["--max-feedback", "5"], "--reward-batch must be positive"),
+    (["--env", "cheetah_run", "--max-feedback", "5"], "--reward-batch must be positive"),
+    (["--max-feedback", "50"], "--reward-batch 100 is above --max-feedback 50 (the first session asks"),
     (["--num-seed-steps", "100", "--num-unsup-steps", "100"], "leaves no complete episode"),
     (["--num-unsup-steps", "600000"], "must come before --num-train-steps"),
     (["--teacher-eps-mistake", "1.5"], "--teacher-eps-mistake must be in [0, 1]"),

@@ -70,7 +70,7 @@ def test_quick_mode_end_to_end(tmp_path):
                           timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     csvs = sorted((out / "walker_walk").glob("*.csv"))
-    assert len(csvs) == 6 * 2 and all(len(p.read_text().splitlines()) == 11 for p in csvs)
+    assert len(csvs) == len(fe.SELECTORS) * 2 and all(len(p.read_text().splitlines()) == 11 for p in csvs)
     table = (out / "results.md").read_text()
     assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in table
     rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]

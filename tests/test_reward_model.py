@@ -49,6 +49,27 @@ def test_diverse_ensemble_has_three_architectures_with_nonlinearities():
         assert torch.allclose(r, torch.stack([m(x).squeeze(-1) for m in model.members]).mean(0))
 
 
+def test_diverse_literal_is_figure_17_as_written():
+    """Nets 2 and 3 have no nonlinearity before their output layer's activation (linear models of (s, a)), and
+    dropout stays on when the ensemble predicts, so two predictions of the same input differ."""
+    model = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse-literal")), CPU)
+    wn, drop, deep = model.members
+    assert sum(isinstance(x, torch.nn.PReLU) for x in wn) == 3
+    assert [type(x).__name__ for x in drop] == ["Linear", "Dropout"] * 3 + ["Linear", "Tanh"]
+    assert [type(x).__name__ for x in deep] == ["Linear"] * 10 + ["Tanh"]
+    with torch.no_grad():  # linear: the pre-activation output of a mix is the mix of the outputs
+        a, b = torch.randn(5, 30), torch.randn(5, 30)
+        deep.eval()
+        f = lambda v: deep[:-1](v)
+        assert torch.allclose(f(0.3 * a + 0.7 * b), 0.3 * f(a) + 0.7 * f(b), atol=1e-5)
+    x = torch.randn(7, 30)
+    assert not torch.equal(model.predict(x), model.predict(x))
+    sa = np.random.default_rng(0).normal(size=(4, 5, 30)).astype(np.float32)
+    assert not np.array_equal(model.segment_returns(sa), model.segment_returns(sa))
+    corrected = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse")), CPU)
+    assert np.array_equal(corrected.segment_returns(sa), corrected.segment_returns(sa))
+
+
 def test_segment_returns_sum_member_rewards_over_the_segment():
     model = pu.RewardEnsemble(4, pu.resolve(pu.Args()), CPU)
     sa = np.random.default_rng(0).normal(size=(5, 6, 4)).astype(np.float32)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from conftest import SMALL_FLAGS, read_csv, run_script
 
 SELECTORS = ["pebble_uniform", "pebble_disagreement", "pebble_entropy", "pebble_extreme_disagreement",
-             "pebble_fixed_centroids", "pebble_minmax_kmeans"]
+             "pebble_fixed_centroids", "pebble_minmax_kmeans", "pebble_kcenter"]
 
 
 class FakeEnsemble:
@@ -75,7 +75,7 @@ def test_ranking_selectors_pick_the_top_of_the_candidates_they_draw(name):
     pool, n = make_pool(mod), 7
     args = mod.resolve(mod.Args(segment=5, large_batch=4))
     model = mod.RewardEnsemble(5, args, mod.torch.device("cpu"))
-    chosen = mod.select_queries(pool, model, n, args, np.random.default_rng(3))
+    chosen = mod.select_queries(pool, model, None, n, args, np.random.default_rng(3))
     candidates = mod.sample_uniform(pool, n * 4, args, np.random.default_rng(3))  # the same draws
     score = (mod.mean_member_entropy if name == "pebble_entropy" else mod.disagreement)(model, candidates)
     order = np.argsort(-score, kind="stable")
@@ -86,18 +86,40 @@ def test_ranking_selectors_pick_the_top_of_the_candidates_they_draw(name):
     np.testing.assert_array_equal(chosen.r2, candidates.r2[second])
 
 
+@pytest.mark.parametrize("features", ["first", "pair"])
 @pytest.mark.parametrize("name", ["pebble_minmax_kmeans", "pebble_fixed_centroids"])
-def test_clustering_selectors_keep_candidate_pairs_intact(name):
+def test_clustering_selectors_keep_candidate_pairs_intact(name, features):
     mod = importlib.import_module(name)
     pool, n = make_pool(mod), 9
-    args = mod.resolve(mod.Args(segment=5, large_batch=5))
-    chosen = mod.select_queries(pool, None, n, args, np.random.default_rng(1))
+    args = mod.resolve(mod.Args(segment=5, large_batch=5, cluster_features=features))
+    chosen = mod.select_queries(pool, None, None, n, args, np.random.default_rng(1))
     candidates = mod.sample_uniform(pool, n * 5, args, np.random.default_rng(1))
     flat = lambda q: np.concatenate([q.sa1.reshape(len(q.sa1), -1), q.sa2.reshape(len(q.sa2), -1)], 1)
     rows = {row.tobytes(): i for i, row in enumerate(flat(candidates))}
     picked = [rows[row.tobytes()] for row in flat(chosen)]  # every chosen pair is one candidate, whole
     assert len(set(picked)) == n
     np.testing.assert_array_equal(chosen.r1, candidates.r1[picked])
+
+
+@pytest.mark.parametrize("name", ["pebble_minmax_kmeans", "pebble_fixed_centroids"])
+def test_cluster_features_first_clusters_the_first_segments_only(name):
+    """The chosen pairs are cluster_select's picks on the first segments alone ('first') or on the whole pairs
+    ('pair'), and the two readings choose differently here."""
+    mod = importlib.import_module(name)
+    pool, n = make_pool(mod), 6
+    picked = {}
+    for features in ("first", "pair"):
+        args = mod.resolve(mod.Args(segment=5, large_batch=5, cluster_features=features))
+        rng = np.random.default_rng(4)
+        candidates = mod.sample_uniform(pool, n * 5, args, rng)
+        first = candidates.sa1.reshape(len(candidates.sa1), -1)
+        x = first if features == "first" else np.concatenate([first, candidates.sa2.reshape(len(first), -1)], 1)
+        expected = mod.cluster_select(x, n, args, rng)  # the rng continues exactly as select_queries' does
+        chosen = mod.select_queries(pool, None, None, n, args, np.random.default_rng(4))
+        np.testing.assert_array_equal(chosen.sa1, candidates.sa1[expected])
+        np.testing.assert_array_equal(chosen.sa2, candidates.sa2[expected])
+        picked[features] = sorted(expected.tolist())
+    assert picked["first"] != picked["pair"] and mod.Args().cluster_features == "first"
 
 
 @settings(max_examples=25, deadline=None)
@@ -108,13 +130,15 @@ def test_property_every_selector_returns_exactly_reward_batch_pairs(name, n, lar
     pool = make_pool(mod, episodes=episodes, horizon=12, seed=seed)
     args = mod.resolve(mod.Args(segment=segment, large_batch=large_batch, ensemble="pebble"))
     model = mod.RewardEnsemble(5, args, mod.torch.device("cpu"))
-    q = mod.select_queries(pool, model, n, args, np.random.default_rng(seed))
+    prefs = mod.PreferenceBuffer(10, segment, 5, mod.torch.device("cpu"))  # empty: every label skipped so far
+    q = mod.select_queries(pool, model, prefs, n, args, np.random.default_rng(seed))
     assert q.sa1.shape == q.sa2.shape == (n, segment, 5) and q.r1.shape == q.r2.shape == (n, segment)
 
 
 @pytest.mark.parametrize("name,default", [("pebble_uniform", "pebble"), ("pebble_disagreement", "pebble"),
                                           ("pebble_entropy", "pebble"), ("pebble_extreme_disagreement", "diverse"),
-                                          ("pebble_fixed_centroids", "diverse"), ("pebble_minmax_kmeans", "diverse")])
+                                          ("pebble_fixed_centroids", "diverse"), ("pebble_minmax_kmeans", "diverse"),
+                                          ("pebble_kcenter", "pebble")])
 def test_default_ensembles(name, default):
     assert importlib.import_module(name).Args().ensemble == default
 
@@ -134,6 +158,64 @@ def test_variant_flags_are_validated(argv, message, tmp_path):
     proc = run_script("pebble_minmax_kmeans.py", *argv, "--output-dir", str(tmp_path), check=False)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1 and message in err[0] and not any(tmp_path.iterdir())
+
+
+def brute_force_kcenter(candidates, labelled, n):
+    """Greedy k-center the slow way: every round, every unpicked candidate's distance to every reference row."""
+    picks = []
+    for _ in range(n):
+        reference = list(labelled) + [candidates[i] for i in picks]
+        best, best_i = -1.0, None
+        for i, c in enumerate(candidates):
+            if i in picks:
+                continue
+            d = min((math.dist(c, r) for r in reference), default=math.inf)
+            if d > best:  # strictly larger: the first index wins a tie
+                best, best_i = d, i
+        picks.append(best_i)
+    return picks
+
+
+def test_kcenter_greedy_on_a_hand_made_example():
+    kc = importlib.import_module("pebble_kcenter")
+    candidates = np.array([[1.0], [5.0], [2.0], [10.0], [9.0]])
+    # farthest from the labelled 0 is 10; then 5 (distances 1, 5, 2, -, 1); then 2 (1, -, 2, -, 1)
+    assert kc.kcenter_greedy(candidates, np.array([[0.0]]), 3).tolist() == [3, 1, 2]
+    assert kc.kcenter_greedy(candidates, np.zeros((0, 1)), 2).tolist() == [0, 3]  # nothing labelled: first, farthest
+    ties = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])  # all at distance 1 from the origin
+    assert kc.kcenter_greedy(ties, np.zeros((1, 2)), 1).tolist() == [0]
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(1, 12), labelled=st.integers(0, 6), dim=st.integers(1, 5), seed=st.integers(0, 10**6))
+def test_kcenter_greedy_matches_a_brute_force_greedy(n, labelled, dim, seed):
+    kc = importlib.import_module("pebble_kcenter")
+    rng = np.random.default_rng(seed)
+    candidates, ref = rng.normal(size=(n + 8, dim)), rng.normal(size=(labelled, dim))
+    assert kc.kcenter_greedy(candidates, ref, n).tolist() == brute_force_kcenter(candidates, ref, n)
+
+
+@pytest.mark.parametrize("prefilter", ["none", "disagreement", "entropy"])
+def test_kcenter_selects_whole_candidate_pairs_by_their_states_against_the_labelled_ones(prefilter):
+    kc = importlib.import_module("pebble_kcenter")
+    pool, n = make_pool(kc), 6
+    args = kc.resolve(kc.Args(segment=5, large_batch=4, prefilter=prefilter))
+    model = kc.RewardEnsemble(5, args, kc.torch.device("cpu"))
+    prefs = kc.PreferenceBuffer(50, 5, 5, kc.torch.device("cpu"))
+    first = kc.sample_uniform(pool, 5, args, np.random.default_rng(9))
+    prefs.add(first.sa1, first.sa2, np.zeros(5, dtype=np.int64))
+    chosen = kc.select_queries(pool, model, prefs, n, args, np.random.default_rng(3))
+    candidates = kc.sample_uniform(pool, n * 4, args, np.random.default_rng(3))  # the same draws
+    keep = np.arange(n * 4)
+    if prefilter != "none":
+        score = (kc.disagreement if prefilter == "disagreement" else kc.mean_member_entropy)(model, candidates)
+        keep = np.argsort(-score, kind="stable")[:n * 2]
+    obs = pool.obs_dim
+    feats = lambda q, idx: np.concatenate([q.sa1[idx, :, :obs].reshape(len(idx), -1),
+                                           q.sa2[idx, :, :obs].reshape(len(idx), -1)], 1)
+    expected = keep[brute_force_kcenter(feats(candidates, keep), feats(first, np.arange(5)), n)]
+    for part, name in zip(chosen, chosen._fields):
+        np.testing.assert_array_equal(part, getattr(candidates, name)[expected], err_msg=name)
 
 
 @pytest.mark.parametrize("name", SELECTORS[1:])

@@ -175,10 +175,10 @@ class Recorder:
                 return orig(pool, n, *a, **k)
 
             @wrap(mod)
-            def select_queries(orig, pool, model, n, *a, **k):
+            def select_queries(orig, pool, model, prefs, n, *a, **k):
                 self.in_selection = True
                 try:
-                    out = orig(pool, model, n, *a, **k)
+                    out = orig(pool, model, prefs, n, *a, **k)
                 finally:
                     self.in_selection = False
                 self.record("queries", ("selected", n))

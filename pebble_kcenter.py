@@ -1,0 +1,1009 @@
+"""PEBBLE with greedy k-center query sampling (BPref feed_type 3; with --prefilter, feed types 4 and 5).
+
+    python pebble_kcenter.py --env walker_walk --seed 1
+    python pebble_kcenter.py --env quadruped_walk --prefilter disagreement --seed 3
+
+BPref's diversity sampler, the natural rival of a diversity-seeking selector such as Diverse Minmax KMeans.
+Every feedback session after the first (always uniform) draws large_batch * reward_batch candidate pairs
+uniformly. Each pair's features are the flattened observations (state parts only, not the actions) of its two
+segments, 2 * segment * obs_dim numbers. Greedy k-center (spec 5.4) then picks reward_batch of them one at a
+time: each pick is the candidate whose smallest L2 distance to every pair labelled so far and to the picks of
+this session is largest (first index on ties, no randomness). --prefilter disagreement | entropy first keeps
+the half of the candidates with the highest disagreement or mean member entropy (feed types 4 and 5), then
+k-center picks from those. It keeps BPref's ensemble (--ensemble pebble).
+"""
+import collections
+import dataclasses
+import json
+import math
+import platform
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, NamedTuple, Optional
+
+import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+from common import checkpoint
+from common.env import DMCEnv
+from common.logger import Console, RunLogger
+from common.rundir import DONE, check_flags, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
+from common.seeding import seed_everything
+from common.teacher import EQUAL, Teacher
+
+
+# Values the dissertation's section 4.1 commands give (BPref's scripts): "as the experiments progress only the
+# max_feedback parameter was changed", so reward_batch stays 100 whatever the budget (500 labels: 5 sessions).
+# Other envs use BPref's yaml defaults.
+PRESETS = {
+    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_interact=20_000,
+                        max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
+    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=30_000,
+                           max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
+}
+YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
+                     max_feedback=1400, reward_update=200, num_unsup_steps=5000)
+
+
+def preset(name: str, other: str = ""):
+    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value and
+    the other tasks' default (`other` where that is derived from other flags)."""
+    values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
+    hint = ", ".join(values + [f"other tasks {other or YAML_DEFAULTS[name]}"]) if values else other
+    return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
+                         help_behavior_hint=f"(default: {hint})")
+
+
+@dataclass
+class Args:
+    env: str = "walker_walk"
+    """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
+    seed: int = 1
+    """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
+    num_seed_steps: int = 1000
+    """steps of uniformly random actions at the start"""
+    num_unsup_steps: Annotated[Optional[int], preset("num_unsup_steps")] = None
+    """steps of state-entropy pre-training after the seed steps"""
+    num_train_steps: Annotated[Optional[int], preset("num_train_steps")] = None
+    """total environment steps"""
+    num_interact: Annotated[Optional[int], preset("num_interact")] = None
+    """environment steps between feedback sessions after the first"""
+    max_feedback: Annotated[Optional[int], preset("max_feedback")] = None
+    """query budget: total number of queries asked, skipped ones included"""
+    reward_batch: Annotated[Optional[int], preset("reward_batch", "max_feedback // 10")] = None
+    """queries per feedback session; BPref's scripts scale it with the budget (max_feedback // 10, ten sessions):
+    --reward-batch 50 for 500 labels"""
+    reward_update: Annotated[Optional[int], preset("reward_update")] = None
+    """maximum reward-training epochs per session, early stop at 97% training accuracy"""
+    reward_lr: float = 3e-4
+    """Adam learning rate of the reward ensemble"""
+    segment: int = 50
+    """steps per query segment"""
+    large_batch: int = 10
+    """candidate pool multiplier: selectors that rank candidates draw large_batch * reward_batch pairs"""
+    ensemble_size: int = 3
+    """members of the reward ensemble"""
+    activation: Literal["tanh", "sig", "relu"] = "tanh"
+    """output activation of every reward-ensemble member"""
+    teacher_beta: float = -1.0
+    """teacher rationality (Bradley-Terry temperature); <= 0 gives a perfectly rational teacher"""
+    teacher_gamma: float = 1.0
+    """myopic teacher discount (1: not myopic)"""
+    teacher_eps_mistake: float = 0.0
+    """probability that the teacher flips a label"""
+    teacher_eps_skip: float = 0.0
+    """skip-threshold factor of the mean segment return (0: never skip)"""
+    teacher_eps_equal: float = 0.0
+    """equal-threshold factor of the mean segment return (0: never 'equal')"""
+    actor_lr: Annotated[Optional[float], preset("actor_lr")] = None
+    """actor Adam learning rate"""
+    critic_lr: Annotated[Optional[float], preset("critic_lr")] = None
+    """critic Adam learning rate"""
+    alpha_lr: float = 1e-4
+    """temperature Adam learning rate"""
+    batch_size: int = 1024
+    """SAC minibatch size"""
+    hidden_dim: int = 1024
+    """hidden units of the actor and critic MLPs"""
+    hidden_depth: int = 2
+    """hidden layers of the actor and critic MLPs"""
+    init_temperature: float = 0.1
+    """initial SAC temperature alpha"""
+    critic_tau: float = 0.005
+    """soft target-update rate"""
+    critic_target_update_frequency: int = 2
+    """environment steps between target-critic updates"""
+    discount: float = 0.99
+    """discount factor"""
+    top_k: int = 5
+    """k of the k-nearest-neighbour state-entropy reward"""
+    reset_update: int = 100
+    """SAC updates right after the critic reset at the first feedback session"""
+    eval_frequency: int = 10000
+    """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
+    num_eval_episodes: int = 10
+    """episodes per evaluation, deterministic policy, on a separate env"""
+    replay_buffer_capacity: Annotated[Optional[int], preset("replay_buffer_capacity", "num_train_steps")] = None
+    """replay buffer size (by default it never wraps)"""
+    bpref_quirks: bool = True
+    """reproduce BPref's behaviour-changing quirks (README); --no-bpref-quirks for the corrected behaviour"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
+    cuda: bool = True
+    """use the GPU when one is available"""
+    torch_deterministic: bool = True
+    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
+    num_threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
+    output_dir: str = "runs"
+    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
+    tag: str = ""
+    """optional suffix of the variant directory, to keep runs with other flags apart"""
+    overwrite: bool = False
+    """replace an existing run directory"""
+    resume: Literal["auto", "never"] = "auto"
+    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
+    checkpoint_every: int = 20000
+    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
+    keep_checkpoints: bool = False
+    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (default: deleted once DONE is written)"""
+    progress_every: float = 300.0
+    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
+    # ============================== VARIANT ARGS: begin ==============================
+    ensemble: Literal["pebble", "diverse", "diverse-literal"] = "pebble"
+    """reward ensemble: pebble (identical members), diverse (the dissertation's three architectures, corrected) or
+    diverse-literal (its figure 17 as written: nets 2 and 3 linear, dropout also on when predicting)"""
+    prefilter: Literal["none", "disagreement", "entropy"] = "none"
+    """keep the half of the candidates that the ensemble disputes most (BPref feed_type 4) or is least sure
+    of (feed_type 5) before k-center; none: k-center over all candidates (feed_type 3)"""
+    # ============================== VARIANT ARGS: end ================================
+
+
+VARIANT = Path(__file__).stem
+
+
+def resolve(args: Args) -> Args:
+    """Fills every flag the user did not give: env preset, then BPref's defaults, then derived values."""
+    preset = PRESETS.get(args.env, YAML_DEFAULTS)
+    filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
+    args = dataclasses.replace(args, **filled)
+    if args.reward_batch is None:
+        args = dataclasses.replace(args, reward_batch=args.max_feedback // 10)
+    if args.replay_buffer_capacity is None:
+        args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
+    return args
+
+
+def session_schedule(args: Args) -> list:
+    """(step, queries) of every feedback session the run will hold: the first at num_seed_steps + num_unsup_steps
+    (never clipped), then every num_interact steps while the budget lasts, the last one clipped to what is left."""
+    step, total = args.num_seed_steps + args.num_unsup_steps, args.reward_batch
+    sessions = [(step, args.reward_batch)]
+    while total < args.max_feedback and step + args.num_interact < args.num_train_steps:
+        step += args.num_interact
+        sessions.append((step, min(args.reward_batch, args.max_feedback - total)))
+        total += sessions[-1][1]
+    return sessions
+
+
+def validate(args: Args, episode_length: int) -> None:
+    """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
+    for name in ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch",
+                 "ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency",
+                 "num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency",
+                 "checkpoint_every"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    for name in ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.reward_batch <= 0:
+        raise ValueError(f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)")
+    if args.reward_batch > args.max_feedback:
+        raise ValueError(f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback} (the first "
+                         f"session asks reward_batch queries: give a smaller --reward-batch)")
+    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
+        raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
+    if not 0 < args.teacher_gamma <= 1:
+        raise ValueError(f"--teacher-gamma must be in (0, 1], got {args.teacher_gamma}")
+    for name in ("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    first = args.num_seed_steps + args.num_unsup_steps
+    if first >= args.num_train_steps:
+        raise ValueError(f"the first feedback session (step num_seed_steps + num_unsup_steps = {first}) must come "
+                         f"before --num-train-steps {args.num_train_steps}")
+    if first < episode_length:
+        raise ValueError(f"num_seed_steps + num_unsup_steps = {first} leaves no complete episode "
+                         f"({episode_length} steps) to draw the first queries from")
+    if args.replay_buffer_capacity < episode_length:
+        raise ValueError(f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
+                         f"({episode_length} steps)")
+    longest = episode_length - 1 if args.bpref_quirks else episode_length
+    if args.segment > longest:
+        raise ValueError(f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)")
+    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
+        raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+    validate_selection(args)  # the variant's own flags (its query-selection region)
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC networks
+# ----------------------------------------------------------------------------------------------
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
+    layers, d = [], in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def orthogonal_init(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):
+        nn.init.orthogonal_(m.weight)
+        nn.init.zeros_(m.bias)
+
+
+def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
+    """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
+    a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
+    h = net[:-head](x)
+    with torch.autocast(h.device.type, enabled=False):
+        return net[-head:](h.float())
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian; log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, depth, 2 * act_dim)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs):
+        mu, raw = fp32_head(self.net, obs).chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
+        return mu, log_std
+
+    def sample(self, obs):
+        """Reparameterised action and its log-probability (exact tanh Jacobian), shape (B, 1)."""
+        mu, log_std = self(obs)
+        eps = torch.randn_like(mu)
+        u = mu + log_std.exp() * eps
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1, keepdim=True)
+        return torch.tanh(u), log_prob
+
+
+class DoubleQ(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.q2 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs, act):
+        x = torch.cat([obs, act], dim=-1)
+        return fp32_head(self.q1, x), fp32_head(self.q2, x)
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC
+# ----------------------------------------------------------------------------------------------
+class SAC:
+    def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
+        self.args, self.device = args, device
+        self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
+        self.actor = Actor(*self.dims).to(device)
+        self.reset_critic()
+        self.log_alpha = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
+        self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+    def reset_critic(self) -> None:
+        """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
+        self.critic = DoubleQ(*self.dims).to(self.device)
+        self.critic_target = DoubleQ(*self.dims).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
+
+    def state_dict(self) -> dict:
+        parts = dict(actor=self.actor, critic=self.critic, critic_target=self.critic_target, actor_opt=self.actor_opt,
+                     critic_opt=self.critic_opt, alpha_opt=self.alpha_opt)
+        return dict({k: v.state_dict() for k, v in parts.items()}, log_alpha=self.log_alpha.detach().clone())
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
+            getattr(self, k).load_state_dict(state[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
+        a = torch.tanh(self.actor(x)[0]) if deterministic else self.actor.sample(x)[0]
+        return a.clamp(-1, 1)[0].cpu().numpy()
+
+    @torch.no_grad()
+    def target_value(self, reward, next_obs, not_done):
+        """y = r + discount * not_done * (min(Q1', Q2')(s', a') - alpha * log pi(a'|s')), a' ~ pi(.|s')."""
+        with self.autocast:
+            next_act, next_logp = self.actor.sample(next_obs)
+            tq1, tq2 = self.critic_target(next_obs, next_act)
+        v = torch.min(tq1, tq2) - self.log_alpha.exp() * next_logp
+        return reward + self.args.discount * not_done * v
+
+    def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
+        """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
+        target = self.target_value(reward, next_obs, not_done)
+        with self.autocast:
+            q1, q2 = self.critic(obs, act)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
+        with self.autocast:
+            new_act, logp = self.actor.sample(obs)
+            pq1, pq2 = self.critic(obs, new_act)
+        alpha = self.log_alpha.exp().detach()
+        actor_loss = (alpha * logp - torch.min(pq1, pq2)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        self.critic.requires_grad_(True)
+
+        alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        if update_target:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
+                                     self.args.critic_tau)
+        return dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
+                    alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
+
+
+class ReplayBuffer:
+    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring)."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.capacity, self.device, self.idx, self.size = capacity, device, 0, 0
+        self.obs = torch.zeros((capacity, obs_dim), device=device)
+        self.next_obs = torch.zeros((capacity, obs_dim), device=device)
+        self.act = torch.zeros((capacity, act_dim), device=device)
+        self.reward = torch.zeros((capacity, 1), device=device)
+        self.not_done = torch.ones((capacity, 1), device=device)  # DMC: time limits only, always bootstrapped
+
+    def add(self, obs, act, reward: float, next_obs, not_done: float) -> None:
+        i = self.idx
+        self.obs[i] = torch.as_tensor(obs)
+        self.act[i] = torch.as_tensor(act)
+        self.reward[i] = reward
+        self.next_obs[i] = torch.as_tensor(next_obs)
+        self.not_done[i] = not_done
+        self.idx = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int, rng: np.random.Generator):
+        """Uniform with replacement over every stored transition."""
+        i = torch.from_numpy(rng.integers(0, self.size, size=batch)).to(self.device)
+        return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
+
+    def state_dict(self) -> dict:
+        """The stored transitions, compactly: next_obs only where it is not the next slot's obs (episode ends)."""
+        n = self.size
+        following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
+        differs = (self.next_obs[:n] != following).any(1)
+        return dict(idx=self.idx, size=n, obs=self.obs[:n].cpu(), act=self.act[:n].cpu(),
+                    reward=self.reward[:n].cpu(), not_done=self.not_done[:n].cpu(),
+                    next_at=differs.nonzero()[:, 0].cpu(), next_obs=self.next_obs[:n][differs].cpu())
+
+    def load_state_dict(self, state: dict) -> None:
+        n = self.size = state["size"]
+        self.idx = state["idx"]
+        for k in ("obs", "act", "reward", "not_done"):
+            getattr(self, k)[:n] = state[k].to(self.device)
+        self.next_obs[:n] = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
+        self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
+
+    @torch.inference_mode()
+    def relabel(self, reward_model: "RewardEnsemble", chunk: int = 4096) -> None:
+        """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
+        for s in range(0, self.size, chunk):
+            e = min(s + chunk, self.size)
+            self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Unsupervised pre-training: k-NN state-entropy reward
+# ----------------------------------------------------------------------------------------------
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768) -> torch.Tensor:
+    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
+    best = None
+    for s in range(0, len(ref), chunk):
+        d = torch.cdist(x, ref[s:s + chunk])
+        d = d if best is None else torch.cat([best, d], dim=1)
+        best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
+    return best[:, k]
+
+
+class RunningStd:
+    """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
+    (mean + delta + B/n instead of mean + delta * B/n, spec 3.1) and the batch variance is unbiased."""
+
+    def __init__(self, device: torch.device, bpref_quirks: bool):
+        self.quirks = bpref_quirks
+        self.mean = torch.zeros((), device=device)
+        self.var = torch.ones((), device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        b = x.numel()
+        b_mean, b_var = x.mean(), x.var(unbiased=self.quirks)
+        delta, n = b_mean - self.mean, self.count + b
+        self.mean = self.mean + delta + b / n if self.quirks else self.mean + delta * b / n
+        self.var = (self.var * self.count + b_var * b + delta.pow(2) * self.count * b / n) / n
+        self.count = n
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.var.sqrt()
+
+
+def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
+    """One SAC update on the intrinsic reward r = d_k(s) / running std, d_k over every stored state."""
+    obs, act, reward, next_obs, not_done = buffer.sample(args.batch_size, rng)
+    with torch.no_grad():
+        dist = knn_distance(obs, buffer.obs[:buffer.size], args.top_k).unsqueeze(-1)
+        stats.update(dist)
+        intrinsic = dist / stats.std
+    metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)
+    metrics.update(batch_reward=reward.mean(), critic_entropy=dist.mean(), critic_entropy_max=dist.max(),
+                   critic_entropy_min=dist.min(), critic_norm_entropy=intrinsic.mean(),
+                   critic_norm_entropy_max=intrinsic.max(), critic_norm_entropy_min=intrinsic.min())
+    return metrics
+
+
+# ----------------------------------------------------------------------------------------------
+# Reward model: ensemble of MLPs on (s, a), Bradley-Terry preference predictor over segment returns
+# ----------------------------------------------------------------------------------------------
+REWARD_HIDDEN, REWARD_DEPTH = 256, 3
+# Member architectures, cycled over the ensemble. The dissertation's listing (fig. 17) leaves its second and third
+# nets without a nonlinearity, which makes them linear models: "diverse" puts the activation between their layers
+# (the corrected reading), "diverse-literal" builds the listing as written.
+ENSEMBLES = {"pebble": ("leaky_relu",), "diverse": ("weight_norm_prelu", "dropout", "deep"),
+             "diverse-literal": ("weight_norm_prelu", "dropout_linear", "deep_linear")}
+
+
+def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
+    layers, d = [], in_dim
+    for _ in range(REWARD_DEPTH * (3 if arch.startswith("deep") else 1)):
+        if arch == "weight_norm_prelu":
+            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), nn.PReLU()]
+        elif arch.endswith("_linear"):  # the listing as written: no nonlinearity between the layers
+            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([nn.Dropout(0.2)] if arch == "dropout_linear" else [])
+        else:
+            layers += [nn.Linear(d, REWARD_HIDDEN), nn.LeakyReLU()]
+            if arch == "dropout":
+                layers.append(nn.Dropout(0.2))
+        d = REWARD_HIDDEN
+    out = {"tanh": nn.Tanh, "sig": nn.Sigmoid, "relu": nn.ReLU}[activation]()
+    return nn.Sequential(*layers, nn.Linear(d, 1), out)
+
+
+class RewardEnsemble(nn.Module):
+    def __init__(self, in_dim: int, args: Args, device: torch.device):
+        super().__init__()
+        archs = ENSEMBLES[args.ensemble]
+        self.members = nn.ModuleList(reward_member(in_dim, archs[i % len(archs)], args.activation)
+                                     for i in range(args.ensemble_size)).to(device)
+        self.device = device
+        # BPref's reward model never leaves train mode: the listing's dropout net was stochastic when it predicted
+        self.dropout_when_predicting = args.ensemble == "diverse-literal"
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+        self.opt = torch.optim.Adam(self.parameters(), lr=args.reward_lr)
+
+    def member_rewards(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-member reward of each (s, a) row: shape (E, *x.shape[:-1])."""
+        with self.autocast:
+            return torch.stack([fp32_head(m, x, head=2).squeeze(-1) for m in self.members])
+
+    @torch.inference_mode()
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting."""
+        self.train(self.dropout_when_predicting)
+        return self.member_rewards(x).mean(0)
+
+    @torch.inference_mode()
+    def segment_returns(self, sa: np.ndarray, chunk_rows: int = 10_000) -> np.ndarray:
+        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n). In chunks of about chunk_rows
+        (s, a) rows: on CPU one 100k-row pass is about 1.6x slower than ten of 10k rows."""
+        self.train(self.dropout_when_predicting)
+        step = max(1, chunk_rows // max(1, sa.shape[1]))
+        chunks = [torch.as_tensor(sa[i:i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
+        return torch.cat([self.member_rewards(x).sum(-1) for x in chunks], 1).cpu().numpy()
+
+
+def preference_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Bradley-Terry cross-entropy of logits [R_hat(seg1), R_hat(seg2)] (B, 2); label 1 = seg2 preferred,
+    EQUAL = soft target [0.5, 0.5]. Mean over the batch."""
+    p2 = torch.where(labels == EQUAL, 0.5, labels.float())
+    target = torch.stack([1 - p2, p2], dim=-1)
+    return -(target * F.log_softmax(logits, dim=-1)).sum(-1).mean()
+
+
+class PreferenceBuffer:
+    """Labelled pairs (capacity = the query budget, which bounds the number of labels)."""
+
+    def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device):
+        self.seg1 = torch.zeros((capacity, segment, in_dim), device=device)
+        self.seg2 = torch.zeros((capacity, segment, in_dim), device=device)
+        self.label = torch.zeros(capacity, dtype=torch.long, device=device)
+        self.size = 0
+
+    def add(self, sa1: np.ndarray, sa2: np.ndarray, labels: np.ndarray) -> None:
+        s, e = self.size, self.size + len(labels)
+        self.seg1[s:e], self.seg2[s:e] = torch.as_tensor(sa1), torch.as_tensor(sa2)
+        self.label[s:e] = torch.as_tensor(labels)
+        self.size = e
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return dict(size=n, seg1=self.seg1[:n].cpu(), seg2=self.seg2[:n].cpu(), label=self.label[:n].cpu())
+
+    def load_state_dict(self, state: dict) -> None:
+        self.size = n = state["size"]
+        for k in ("seg1", "seg2", "label"):
+            getattr(self, k)[:n] = state[k].to(getattr(self, k).device)
+
+
+def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batch: int = 128) -> float:
+    """One epoch over every stored pair: per-member permutations, member losses summed, one Adam step per
+    minibatch. Returns the mean over members of the training accuracy ('equal' counted as label 0)."""
+    model.train()
+    n = prefs.size
+    perms = [torch.from_numpy(rng.permutation(n)).to(model.device) for _ in model.members]
+    correct = torch.zeros(len(model.members), device=model.device)
+    for s in range(0, n, batch):
+        model.opt.zero_grad(set_to_none=True)
+        loss = 0.0
+        for e, member in enumerate(model.members):
+            idx = perms[e][s:s + batch]
+            x = torch.cat([prefs.seg1[idx], prefs.seg2[idx]])
+            with model.autocast:
+                r = fp32_head(member, x, head=2).sum(dim=(1, 2))
+            logits = torch.stack(r.chunk(2), dim=-1)
+            labels = prefs.label[idx]
+            loss = loss + preference_loss(logits, labels)
+            correct[e] += (logits.argmax(-1) == labels.clamp(min=0)).sum()
+        loss.backward()
+        model.opt.step()
+    return (correct / n).mean().item()
+
+
+def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
+    """Up to reward_update epochs, stopping once the training accuracy exceeds 97%; returns (accuracy, epochs)."""
+    acc, epochs = float("nan"), 0
+    while prefs.size > 0 and epochs < args.reward_update:
+        acc, epochs = train_reward_epoch(model, prefs, rng), epochs + 1
+        if acc > 0.97:
+            break
+    return acc, epochs
+
+
+class QueryPool:
+    """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,)."""
+
+    def __init__(self, max_episodes: int, episode_length: int, obs_dim: int, act_dim: int):
+        self.slots = max_episodes + 1  # one more slot for the episode in progress
+        self.inputs = np.zeros((self.slots, episode_length, obs_dim + act_dim), dtype=np.float32)
+        self.rewards = np.zeros((self.slots, episode_length), dtype=np.float32)
+        self.obs_dim, self.slot, self.t, self.complete = obs_dim, 0, 0, 0
+
+    def add(self, obs, act, reward: float, done: bool) -> None:
+        self.inputs[self.slot, self.t, :self.obs_dim] = obs
+        self.inputs[self.slot, self.t, self.obs_dim:] = act
+        self.rewards[self.slot, self.t] = reward
+        self.t += 1
+        if done:
+            if self.t != self.inputs.shape[1]:
+                raise RuntimeError(f"episode ended after {self.t} steps; the query pool needs fixed-length episodes")
+            self.complete = min(self.complete + 1, self.slots - 1)
+            self.slot, self.t = (self.slot + 1) % self.slots, 0
+
+    def state_dict(self) -> dict:
+        """Only the slots written so far (they fill in order until the ring wraps)."""
+        used = min(self.complete + 1, self.slots)
+        return dict(vars(self), inputs=self.inputs[:used], rewards=self.rewards[:used])
+
+    def load_state_dict(self, state: dict) -> None:
+        state = dict(state)
+        used = len(state["inputs"])
+        self.inputs[:used], self.rewards[:used] = state.pop("inputs"), state.pop("rewards")
+        vars(self).update(state)
+
+    def episodes(self) -> np.ndarray:
+        """Slot indices of the complete episodes, oldest first."""
+        return (self.slot - self.complete + np.arange(self.complete)) % self.slots
+
+
+class Queries(NamedTuple):
+    sa1: np.ndarray  # (n, H, D) segment 1: concat(s, a) per step
+    sa2: np.ndarray
+    r1: np.ndarray  # (n, H) true rewards, seen by the teacher only
+    r2: np.ndarray
+
+
+def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
+    """n pairs of segments, episodes and start offsets uniform with replacement (BPref's draw order:
+    episodes of segment 2, of segment 1, offsets of segment 2, of segment 1). With bpref_quirks a segment
+    never contains an episode's last step (offsets in [0, T - H)); else offsets are in [0, T - H]."""
+    episodes, horizon = pool.episodes(), pool.inputs.shape[1]
+    ep2, ep1 = (episodes[rng.integers(0, len(episodes), size=n)] for _ in range(2))
+    high = horizon - args.segment + (0 if args.bpref_quirks else 1)
+    t2, t1 = (rng.integers(0, high, size=n)[:, None] + np.arange(args.segment) for _ in range(2))
+    return Queries(pool.inputs[ep1[:, None], t1], pool.inputs[ep2[:, None], t2],
+                   pool.rewards[ep1[:, None], t1], pool.rewards[ep2[:, None], t2])
+
+
+# ==================================== VARIANT: QUERY SELECTION: begin ====================================
+def validate_selection(args: Args) -> None:
+    """Greedy k-center has no options that can be out of range (--prefilter is a choice)."""
+
+
+def disagreement(model: RewardEnsemble, q: Queries) -> np.ndarray:
+    """Population std over members of P_e(segment 1 preferred), one value per pair."""
+    diff = model.segment_returns(q.sa1) - model.segment_returns(q.sa2)  # (E, n)
+    return (0.5 * (1.0 + np.tanh(0.5 * diff))).std(0)
+
+
+def mean_member_entropy(model: RewardEnsemble, q: Queries) -> np.ndarray:
+    """Mean over members of the binary entropy (nats) of P_e(segment 1 preferred), one value per pair."""
+    diff = model.segment_returns(q.sa1) - model.segment_returns(q.sa2)  # (E, n)
+    log_p1, log_p2 = -np.logaddexp(0.0, -diff), -np.logaddexp(0.0, diff)
+    return -(np.exp(log_p1) * log_p1 + np.exp(log_p2) * log_p2).mean(0)
+
+
+def state_features(sa1: np.ndarray, sa2: np.ndarray, obs_dim: int) -> np.ndarray:
+    """Per pair: the flattened observations of segment 1, then of segment 2 (BPref's k-center features)."""
+    width = sa1.shape[1] * obs_dim
+    return np.concatenate([sa1[..., :obs_dim].reshape(len(sa1), width), sa2[..., :obs_dim].reshape(len(sa2), width)], 1)
+
+
+def smallest_distances(x: np.ndarray, ref: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """For each row of x its smallest L2 distance to a row of ref (inf when ref is empty), in float64."""
+    best = np.full(len(x), np.inf)
+    x = x.astype(np.float64)
+    x2 = (x * x).sum(1)
+    for s in range(0, len(ref), chunk):
+        r = ref[s:s + chunk].astype(np.float64)
+        d2 = x2[:, None] + (r * r).sum(1)[None] - 2.0 * x @ r.T
+        best = np.minimum(best, np.sqrt(d2.clip(min=0.0)).min(1))
+    return best
+
+
+def kcenter_greedy(candidates: np.ndarray, labelled: np.ndarray, n: int) -> np.ndarray:
+    """Indices of n candidates, each in turn the one farthest from the labelled rows and the picks so far."""
+    nearest = smallest_distances(candidates, labelled)
+    picks = []
+    for _ in range(n):
+        nearest[picks] = -1.0  # never picked twice
+        picks.append(int(np.argmax(nearest)))  # first index on ties
+        nearest = np.minimum(nearest, smallest_distances(candidates, candidates[picks[-1:]]))
+    return np.array(picks, dtype=np.int64)
+
+
+def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuffer, n: int, args: Args,
+                   rng) -> Queries:
+    """Greedy k-center over large_batch * n uniform candidates (or the better half after --prefilter)."""
+    candidates = sample_uniform(pool, n * args.large_batch, args, rng)
+    if args.prefilter != "none":
+        score = (disagreement if args.prefilter == "disagreement" else mean_member_entropy)(model, candidates)
+        keep = np.argsort(-score, kind="stable")[:max(n, len(score) // 2)]
+        candidates = Queries(*(part[keep] for part in candidates))
+    labelled = state_features(prefs.seg1[:prefs.size].cpu().numpy(), prefs.seg2[:prefs.size].cpu().numpy(),
+                              pool.obs_dim)
+    chosen = kcenter_greedy(state_features(candidates.sa1, candidates.sa2, pool.obs_dim), labelled, n)
+    return Queries(*(part[chosen] for part in candidates))
+# ==================================== VARIANT: QUERY SELECTION: end ======================================
+
+
+# ----------------------------------------------------------------------------------------------
+# Main loop
+# ----------------------------------------------------------------------------------------------
+TRAIN_COLUMNS = ("step", "episode", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback",
+                 "actor_loss", "actor_entropy", "actor_target_entropy", "alpha_loss", "alpha_value", "batch_reward",
+                 "critic_loss", "critic_entropy", "critic_entropy_max", "critic_entropy_min", "critic_norm_entropy",
+                 "critic_norm_entropy_max", "critic_norm_entropy_min", "duration", "sps")
+EVAL_COLUMNS = ("step", "episode", "episode_reward", "episode_reward_std", "true_episode_reward", "total_feedback",
+                "labeled_feedback", "wall_time")
+SESSION_COLUMNS = ("step", "session", "queries", "labeled", "total_feedback", "labeled_feedback", "reward_accuracy",
+                   "reward_epochs", "thres_skip", "thres_equal", "select_time", "train_time", "relabel_time")
+TIMING_COLUMNS = ("duration", "sps", "wall_time", "select_time", "train_time", "relabel_time")
+
+
+def fail(message: str) -> None:
+    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
+    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu)."""
+    returns = []
+    for _ in range(episodes):
+        obs, done, total = env.reset(), False, 0.0
+        while not done:
+            obs, reward, done = env.step(agent.act(obs, deterministic=True))
+            total += reward
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+@dataclass
+class Progress:
+    """The loop's counters; saved in every checkpoint."""
+    step: int = 0
+    episode: int = 0
+    episode_step: int = 0
+    done: bool = True
+    episode_reward: float = 0.0  # sum of r_hat over the episode, as predicted when each step was taken
+    true_episode_reward: float = 0.0
+    total_feedback: int = 0
+    labeled_feedback: int = 0
+    interact_count: int = 0
+    sessions: int = 0
+    last_eval: float = float("nan")
+    last_eval_step: int = -1
+    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
+
+
+def main(args: Args) -> dict:
+    args = resolve(args)
+    try:
+        check_flags(args)
+        env = DMCEnv(args.env, args.seed)
+        episode_length = env.episode_length
+        validate(args, episode_length)
+        variant = VARIANT + (f"_{args.tag}" if args.tag else "")
+        run_dir = run_dir_for(args.output_dir, args.env, variant, args.max_feedback, args.seed)
+        plan = plan_run_dir(run_dir, args.overwrite, args.resume, dataclasses.asdict(args))
+        saved = checkpoint.load(run_dir) if plan == "resume" else None
+    except ValueError as err:
+        fail(str(err))
+    if plan == "finished":
+        print(f"{run_dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
+        return json.loads((run_dir / DONE).read_text())
+
+    rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    schedule = session_schedule(args)
+    config = dict(dataclasses.asdict(args), variant=variant, run_dir=str(run_dir), device=str(device),
+                  episode_length=episode_length, python=platform.python_version(), torch=torch.__version__,
+                  threads=torch.get_num_threads(), sessions=len(schedule), session_steps=[s for s, _ in schedule],
+                  session_queries=[n for _, n in schedule])
+    print(json.dumps(config, indent=2))
+    asked = sum(n for _, n in schedule)
+    if asked < args.max_feedback:
+        print(f"warning: only {len(schedule)} feedback sessions fit before --num-train-steps {args.num_train_steps}: "
+              f"{asked} of the {args.max_feedback} queries of --max-feedback will be asked", file=sys.stderr)
+    if saved is None:
+        if plan == "restart":
+            print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
+        try:
+            create_run_dir(run_dir, clear=plan == "restart" or args.overwrite)
+        except OSError as err:
+            fail(f"cannot create run directory {run_dir}: {err.strerror}")
+        write_json(run_dir / "config.json", config)
+
+    obs_dim, act_dim = env.obs_dim, env.act_dim
+    agent = SAC(obs_dim, act_dim, args, device)
+    buffer = ReplayBuffer(args.replay_buffer_capacity, obs_dim, act_dim, device)
+    reward_model = RewardEnsemble(obs_dim + act_dim, args, device)
+    prefs = PreferenceBuffer(args.max_feedback, args.segment, obs_dim + act_dim, device)
+    pool = QueryPool(100, episode_length, obs_dim, act_dim)
+    teacher = Teacher(args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip,
+                      args.teacher_eps_equal)
+    entropy_stats = RunningStd(device, args.bpref_quirks)
+    first_session = args.num_seed_steps + args.num_unsup_steps
+    p, obs = Progress(), None
+    recent_true_returns = collections.deque(maxlen=10)
+    metrics: dict = collections.defaultdict(list)
+
+    def snapshot() -> dict:
+        """Everything the rest of the run depends on."""
+        return dict(progress=dataclasses.asdict(p), obs=obs, recent_true_returns=list(recent_true_returns),
+                    metrics={k: torch.stack(v).cpu() for k, v in metrics.items()}, agent=agent.state_dict(),
+                    buffer=buffer.state_dict(), reward_model=reward_model.state_dict(),
+                    reward_opt=reward_model.opt.state_dict(), prefs=prefs.state_dict(), pool=pool.state_dict(),
+                    teacher=dataclasses.asdict(teacher), entropy_stats=vars(entropy_stats).copy(),
+                    env=env.get_state(), eval_env=eval_env.get_state(), rng=checkpoint.rng_state(rngs),
+                    log_rows=logger.row_counts())
+
+    if saved is not None:
+        p = Progress(**saved["progress"])
+        obs = saved["obs"]
+        recent_true_returns.extend(saved["recent_true_returns"])
+        metrics.update({k: list(v.to(device)) for k, v in saved["metrics"].items()})
+        agent.load_state_dict(saved["agent"])
+        buffer.load_state_dict(saved["buffer"])
+        reward_model.load_state_dict(saved["reward_model"])
+        reward_model.opt.load_state_dict(saved["reward_opt"])
+        prefs.load_state_dict(saved["prefs"])
+        pool.load_state_dict(saved["pool"])
+        teacher = dataclasses.replace(teacher, **saved["teacher"])
+        vars(entropy_stats).update({k: v.to(device) if torch.is_tensor(v) else v
+                                    for k, v in saved["entropy_stats"].items()})
+        env.set_state(saved["env"])
+        eval_env.set_state(saved["eval_env"])
+        checkpoint.set_rng_state(saved["rng"], rngs)
+        print(f"resuming {run_dir} at step {p.step}", file=sys.stderr)
+    try:
+        logger = RunLogger(run_dir, dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS),
+                           resume=(saved["log_rows"], p.step) if saved is not None else None)
+    except ValueError as err:
+        fail(str(err))
+    del saved
+
+    stop = []  # the signal that asked the run to stop, checked at every step boundary
+
+    def on_signal(signum, frame):
+        if stop:
+            raise KeyboardInterrupt  # a second signal: stop now
+        stop.append(signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+        signal.signal(sig, on_signal)
+    start = episode_start = time.time() - p.elapsed
+    console = Console(dict(seed=args.num_seed_steps, pretrain=first_session, train=args.num_train_steps), p.step,
+                      args.progress_every, args.max_feedback)
+
+    def run_eval():
+        mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
+        p.last_eval, p.last_eval_step = mean, p.step
+        logger.log("eval", dict(step=p.step, episode=p.episode, episode_reward=mean, episode_reward_std=std,
+                                true_episode_reward=mean, total_feedback=p.total_feedback,
+                                labeled_feedback=p.labeled_feedback, wall_time=time.time() - start), p.step)
+        console.line(f"eval at step {p.step}: return {mean:.1f} +- {std:.1f} over {args.num_eval_episodes} episodes")
+
+    def feedback_session(first: bool):
+        n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - p.total_feedback)
+        teacher.set_thresholds(np.mean(recent_true_returns) * args.segment / episode_length, first, args.bpref_quirks)
+        t0 = time.time()
+        if first:  # the first session is always uniform (BPref)
+            queries = sample_uniform(pool, n, args, rngs["queries"])
+        else:
+            queries = select_queries(pool, reward_model, prefs, n, args, rngs["queries"])
+        t1 = time.time()
+        kept, labels = teacher.label(queries.r1, queries.r2, rngs["queries"])
+        prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
+        p.total_feedback, p.labeled_feedback = p.total_feedback + n, p.labeled_feedback + len(labels)
+        p.sessions += 1
+        accuracy, epochs = train_reward(reward_model, prefs, args, rngs["queries"])
+        t2 = time.time()
+        buffer.relabel(reward_model)
+        logger.log("sessions", dict(step=p.step, session=p.sessions, queries=n, labeled=len(labels),
+                                    total_feedback=p.total_feedback, labeled_feedback=p.labeled_feedback,
+                                    reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip,
+                                    thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=t2 - t1,
+                                    relabel_time=time.time() - t2), p.step)
+        console.line(f"session {p.sessions} at step {p.step}: {n} queries, {len(labels)} labelled, feedback "
+                     f"{p.total_feedback}/{args.max_feedback}, reward accuracy {accuracy:.3f} after {epochs} epochs, "
+                     f"{time.time() - t0:.1f} s")
+
+    def save_checkpoint():
+        t = time.time()
+        p.elapsed = t - start
+        size = checkpoint.save(run_dir, snapshot())
+        logger.tb.add_scalar("checkpoint/seconds", time.time() - t, p.step)
+        logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, p.step)
+
+    while p.step < args.num_train_steps:
+        if p.done:
+            obs, p.done = env.reset(), False
+            p.episode_reward = p.true_episode_reward = 0.0
+            p.episode_step, p.episode, episode_start = 0, p.episode + 1, time.time()
+
+        out = None
+        if p.step < args.num_seed_steps:
+            action = rngs["actions"].uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
+        else:
+            action = agent.act(obs, deterministic=False)
+
+        if p.step == first_session:
+            feedback_session(first=True)
+            agent.reset_critic()
+            for i in range(args.reset_update):
+                batch = buffer.sample(args.batch_size, rngs["replay"])
+                out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
+            p.interact_count = 0
+        elif p.step > first_session:
+            if p.total_feedback < args.max_feedback and p.interact_count == args.num_interact:
+                feedback_session(first=False)
+                p.interact_count = 0
+            batch = buffer.sample(args.batch_size, rngs["replay"])
+            out = agent.update(*batch, update_target=p.step % args.critic_target_update_frequency == 0)
+        elif p.step > args.num_seed_steps:
+            out = pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"],
+                                  update_target=p.step % args.critic_target_update_frequency == 0)
+        for k, v in (out or {}).items():
+            metrics[k].append(v)
+
+        next_obs, reward, p.done = env.step(action)
+        sa = torch.as_tensor(np.concatenate([obs, action]), device=device)
+        reward_hat = reward_model.predict(sa.unsqueeze(0)).item()
+        p.episode_reward += reward_hat
+        p.true_episode_reward += reward
+        pool.add(obs, action, reward, p.done)
+        buffer.add(obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
+        obs = next_obs
+        p.episode_step, p.step, p.interact_count = p.episode_step + 1, p.step + 1, p.interact_count + 1
+        console.tick(p.step, p.last_eval, p.total_feedback)
+
+        if p.done:
+            duration = time.time() - episode_start
+            if p.step > args.num_seed_steps:
+                row = {k: torch.stack(v).float().mean().item() for k, v in metrics.items()}
+                row.update(step=p.step, episode=p.episode, episode_reward=p.episode_reward,
+                           true_episode_reward=p.true_episode_reward, total_feedback=p.total_feedback,
+                           labeled_feedback=p.labeled_feedback, actor_target_entropy=agent.target_entropy,
+                           duration=duration, sps=p.episode_step / duration)
+                logger.log("train", row, p.step)
+            metrics.clear()
+            recent_true_returns.append(p.true_episode_reward)
+            if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
+                run_eval()  # at the first episode end at or after each multiple of eval_frequency
+        if stop or (p.step % args.checkpoint_every == 0 and p.step < args.num_train_steps):
+            save_checkpoint()
+            if stop:
+                logger.close()
+                console.close()
+                print(f"stopped by {signal.Signals(stop[0]).name} at step {p.step}; checkpoint written to {run_dir}; "
+                      f"run the same command to resume", file=sys.stderr)
+                raise SystemExit(checkpoint.EXIT_PREEMPTED)
+
+    console.close()
+    if p.last_eval_step != p.step:
+        run_eval()  # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
+    save_checkpoint()
+    save_torch(run_dir / "model_final.pt", dict(actor=agent.actor.state_dict(), critic=agent.critic.state_dict(),
+                                                critic_target=agent.critic_target.state_dict(),
+                                                log_alpha=agent.log_alpha.detach().cpu(),
+                                                reward_model=reward_model.state_dict()))
+    logger.close()
+    summary = dict(step=p.step, episode=p.episode, final_eval_return=p.last_eval, total_feedback=p.total_feedback,
+                   labeled_feedback=p.labeled_feedback, sessions=p.sessions, wall_time=time.time() - start)
+    write_json(run_dir / DONE, summary)
+    if not args.keep_checkpoints:
+        checkpoint.remove(run_dir)  # DONE and model_final.pt hold what a finished run is for
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
