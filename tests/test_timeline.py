@@ -73,10 +73,16 @@ class Recorder:
     """Wraps the script's objects; `events` is the observed timeline, `problems` what an observation contradicted."""
 
     def __init__(self, mod, monkeypatch):
-        self.mod, self.events, self.problems = mod, [], []
-        self.step, self.envs, self.agent, self.buffer, self.stats = 0, [], None, None, None
-        self.in_pretrain = self.in_selection = self.in_eval = False
-        self.obs, self.seed_actions, self.eval_steps, self.deterministic_training_actions = {}, [], 0, 0
+        self.events = []  # (step, event, detail): the observed timeline
+        self.problems = []  # what an observation contradicted
+        self.step = 0  # training env steps taken
+        self.envs = []  # every DMCEnv made: the training env first, then the evaluation env
+        self.agent = self.buffer = self.stats = None  # the run's SAC, ReplayBuffer and RunningStd
+        self.in_pretrain = self.in_selection = self.in_eval = False  # inside pretrain_update / select_queries / evaluate
+        self.obs = {}  # id(env): the observation its last reset or step returned
+        self.seed_actions = []
+        self.eval_steps = 0
+        self.deterministic_training_actions = 0
         wrap = self.wrap(monkeypatch)
 
         @wrap(mod.DMCEnv)

@@ -1,0 +1,57 @@
+"""What keeping the output layers in fp32 costs under --precision bf16: one SAC update at the paper
+configuration with the heads in fp32 (the scripts) against the same update with the whole networks in bf16
+(before the fix), interleaved in one run so machine noise hits both alike.
+
+    python benchmarks/bf16_heads.py --reps 15
+"""
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+import pebble_uniform as pu  # noqa: E402
+
+
+def bf16_everywhere(net, x, head=1):
+    """The old forward: every layer under autocast, the output rounded to bf16 and then cast to fp32."""
+    return net(x).float()
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--reps", type=int, default=15)
+    p.add_argument("--obs-dim", type=int, default=78)  # quadruped_walk
+    p.add_argument("--act-dim", type=int, default=12)
+    opts = p.parse_args()
+    torch.manual_seed(0)
+    args = pu.resolve(pu.Args(env="quadruped_walk", precision="bf16"))
+    agent = pu.SAC(opts.obs_dim, opts.act_dim, args, torch.device("cpu"))
+    n = args.batch_size
+    batch = (torch.randn(n, opts.obs_dim), torch.rand(n, opts.act_dim) * 2 - 1, torch.rand(n, 1),
+             torch.randn(n, opts.obs_dim), torch.ones(n, 1))
+    heads = {"fp32 heads": pu.fp32_head, "bf16 throughout": bf16_everywhere}
+    times = {k: [] for k in heads}
+    for rep in range(opts.reps + 2):  # two warm-up rounds
+        for name, fn in heads.items():
+            pu.fp32_head = fn
+            t = time.perf_counter()
+            agent.update(*batch, update_target=True)
+            if rep >= 2:
+                times[name].append(time.perf_counter() - t)
+    pu.fp32_head = heads["fp32 heads"]
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden {args.hidden_dim}x{args.hidden_depth}, "
+          f"batch {n}, bf16 autocast, medians of {opts.reps}")
+    for k, v in med.items():
+        print(f"  SAC update, {k}: {v * 1e3:.1f} ms")
+    print(f"  fp32 heads / bf16 throughout: {med['fp32 heads'] / med['bf16 throughout']:.3f}x")
+
+
+if __name__ == "__main__":
+    main()
