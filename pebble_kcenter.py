@@ -616,6 +616,32 @@ def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng
     return acc, epochs
 
 
+def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson's correlation in float64; NaN when either side is constant."""
+    a, b = a - a.mean(), b - b.mean()
+    denom = np.sqrt((a * a).sum() * (b * b).sum())
+    return float((a * b).sum() / denom) if denom > 0 else float("nan")
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0 .. n-1, tied values sharing their mean rank (what Spearman's rho ranks with)."""
+    ranks = np.empty(len(x))
+    ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    return (np.bincount(inverse, weights=ranks) / counts)[inverse]
+
+
+def reward_correlation(model: RewardEnsemble, pool: "QueryPool", chunk: int = 10_000) -> tuple:
+    """(Pearson, Spearman) of r_hat(s, a) with the true reward over every transition of the pool's complete
+    episodes: whether the feedback is working, before the returns move."""
+    episodes = pool.episodes()
+    x = pool.inputs[episodes].reshape(-1, pool.inputs.shape[-1])
+    true = pool.rewards[episodes].reshape(-1).astype(np.float64)
+    pred = np.concatenate([model.predict(torch.as_tensor(x[s:s + chunk], device=model.device)).cpu().numpy()
+                           for s in range(0, len(x), chunk)]).astype(np.float64)
+    return pearson(pred, true), pearson(average_ranks(pred), average_ranks(true))
+
+
 class QueryPool:
     """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,)."""
 
@@ -743,7 +769,8 @@ TRAIN_COLUMNS = ("step", "episode", "episode_reward", "true_episode_reward", "to
 EVAL_COLUMNS = ("step", "episode", "episode_reward", "episode_reward_std", "true_episode_reward", "total_feedback",
                 "labeled_feedback", "wall_time")
 SESSION_COLUMNS = ("step", "session", "queries", "labeled", "total_feedback", "labeled_feedback", "reward_accuracy",
-                   "reward_epochs", "thres_skip", "thres_equal", "select_time", "train_time", "relabel_time")
+                   "reward_epochs", "reward_pearson", "reward_spearman", "thres_skip", "thres_equal", "select_time",
+                   "train_time", "relabel_time")
 TIMING_COLUMNS = ("duration", "sps", "wall_time", "select_time", "train_time", "relabel_time")
 
 
@@ -907,13 +934,17 @@ def main(args: Args) -> dict:
         accuracy, epochs = train_reward(reward_model, prefs, args, rngs["queries"])
         t2 = time.time()
         buffer.relabel(reward_model)
+        t3 = time.time()
+        r_pearson, r_spearman = reward_correlation(reward_model, pool)
         logger.log("sessions", dict(step=p.step, session=p.sessions, queries=n, labeled=len(labels),
                                     total_feedback=p.total_feedback, labeled_feedback=p.labeled_feedback,
-                                    reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip,
+                                    reward_accuracy=accuracy, reward_epochs=epochs, reward_pearson=r_pearson,
+                                    reward_spearman=r_spearman, thres_skip=teacher.thres_skip,
                                     thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=t2 - t1,
-                                    relabel_time=time.time() - t2), p.step)
+                                    relabel_time=t3 - t2), p.step)
         console.line(f"session {p.sessions} at step {p.step}: {n} queries, {len(labels)} labelled, feedback "
                      f"{p.total_feedback}/{args.max_feedback}, reward accuracy {accuracy:.3f} after {epochs} epochs, "
+                     f"r_hat vs true reward: Pearson {r_pearson:.3f}, Spearman {r_spearman:.3f}, "
                      f"{time.time() - t0:.1f} s")
 
     def save_checkpoint():

@@ -25,6 +25,7 @@ def test_files_columns_and_schedule(small_runs):
     assert {"step", "episode", "episode_reward", "total_feedback", "labeled_feedback", "wall_time"} <= set(evals[0])
     assert [int(r["step"]) for r in sessions] == [1500, 2000, 2500]
     assert [int(r["queries"]) for r in sessions] == [10, 10, 10]
+    assert all(-1 <= float(r[c]) <= 1 for r in sessions for c in ("reward_pearson", "reward_spearman"))
     assert [int(r["total_feedback"]) for r in sessions] == [10, 20, 30]
     assert [int(r["step"]) for r in evals] == [1000, 2000, 3000]
     assert [int(r["step"]) for r in train] == [1000, 2000, 3000]

@@ -119,3 +119,36 @@ def test_train_epoch_takes_ceil_n_over_128_adam_steps_and_stops_early():
     empty = pu.PreferenceBuffer(10, 5, 4, CPU)
     acc, epochs = pu.train_reward(model, empty, args, rng)
     assert epochs == 0 and math.isnan(acc)
+
+
+def test_pearson_and_average_ranks_match_scipy():
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=200), rng.normal(size=200)
+    ties = np.round(rng.normal(size=200), 1)  # many ties
+    assert pu.pearson(a, b) == pytest.approx(stats.pearsonr(a, b)[0], abs=1e-12)
+    np.testing.assert_allclose(pu.average_ranks(ties), stats.rankdata(ties) - 1)
+    rho = pu.pearson(pu.average_ranks(ties), pu.average_ranks(b))
+    assert rho == pytest.approx(stats.spearmanr(ties, b)[0], abs=1e-12)
+    assert math.isnan(pu.pearson(np.ones(5), np.arange(5.0)))
+
+
+def test_reward_correlation_is_over_the_pools_complete_episodes():
+    class Monotone:  # r_hat = tanh(2 x_0): monotone in the true reward x_0, not linear
+        device = CPU
+
+        def predict(self, x):
+            return torch.tanh(2 * x[:, 0])
+
+    pool = pu.QueryPool(100, 4, 2, 1)
+    rng = np.random.default_rng(1)
+    for e in range(3):
+        for t in range(4):
+            obs = rng.normal(size=2).astype(np.float32)
+            pool.add(obs, np.array([0.5], np.float32), float(obs[0]), t == 3)
+    pool.add(np.array([9.0, 9.0], np.float32), np.array([0.5], np.float32), -9.0, False)  # in progress: left out
+    pearson, spearman = pu.reward_correlation(Monotone(), pool)
+    true = pool.rewards[pool.episodes()].reshape(-1).astype(np.float64)
+    assert len(true) == 12 and spearman == pytest.approx(1.0)
+    assert pearson == pytest.approx(np.corrcoef(np.tanh(2 * true), true)[0, 1], abs=1e-6) and pearson < 0.999
