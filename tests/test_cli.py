@@ -79,6 +79,8 @@ BAD = [
     (["--reward-lr", "0"], "--reward-lr must be positive"),
     (["--teacher-beta", "nan"], "--teacher-beta must be a finite number, got nan"),
     (["--teacher-gamma", "inf"], "--teacher-gamma must be a finite number, got inf"),
+]
+SAC_TOO = [  # flags sac_true_reward.py has as well
     (["--critic-lr", "-inf"], "--critic-lr must be a finite number, got -inf"),
     (["--tag", "../../../escape"], "--tag may hold only letters, digits"),
     (["--tag", "a/b"], "--tag may hold only letters, digits"),
@@ -87,6 +89,7 @@ BAD = [
     (["--seed", str(2**32)], "--seed must be in [0, "),
     (["--replay-buffer-capacity", "999"], "--replay-buffer-capacity 999 is smaller than one episode (1000 steps)"),
 ]
+BAD += SAC_TOO
 CLUSTERING_BAD = [
     (["--tol", "nan"], "--tol must be a finite number, got nan"),
     (["--n-clusters", "1001"], "--n-clusters 1001 is above the 1000 candidates of a session"),
@@ -116,7 +119,7 @@ def test_bad_clustering_input_fails_with_one_line(script, argv, message, tmp_pat
 def test_sac_true_reward_rejects_the_same_bad_input(tmp_path, capsys):
     import sac_true_reward
 
-    for argv, message in BAD[-7:]:  # from --critic-lr on: the flags it has
+    for argv, message in SAC_TOO:
         assert_one_line_error(sac_true_reward, argv, message, tmp_path / "runs", capsys)
 
 

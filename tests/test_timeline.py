@@ -6,7 +6,7 @@ replaced). What is recorded is observed, not taken from the call's arguments: a 
 the target critic's weights, a deterministic action is one equal to tanh(mu(s)), a relabel is a buffer whose
 every reward equals r_hat(s, a) afterwards, an intrinsic reward is one equal to a brute-force k-NN distance
 over the running std. The expected event list comes from `bpref_timeline`, a direct transcription of the
-pseudocode of train_PEBBLE.py (BPref, lines 168-224 of its loop), written independently of main().
+pseudocode of the training loop in BPref's train_PEBBLE.py, written independently of main().
 
 `CLEANPEBBLE_TIMELINE_SCRIPT=path/to/mutant.py` points the baseline's test at another file: scripts/mutants.py
 uses it to check that deliberate breaks of the schedule make this test fail.
