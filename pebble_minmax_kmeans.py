@@ -69,14 +69,22 @@ PRESETS = {
                            max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
 }
 YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
-                     max_feedback=1400, reward_update=200, num_unsup_steps=5000)
+                     max_feedback=1400, reward_update=200, num_unsup_steps=5000, hidden_dim=1024, batch_size=1024)
+# --preset small: PEBBLE at a scale one CPU core runs in minutes (docs/learning.md). It sets only what differs from
+# the paper scale; the seed steps (1000), the evaluation (every 10k steps, 10 episodes) and the env's learning rates
+# stay as they are, the replay capacity follows num_train_steps (60k), and any flag given on the command line wins.
+SMALL = dict(hidden_dim=256, batch_size=256, num_train_steps=60_000, num_unsup_steps=9000, num_interact=6000,
+             max_feedback=180, reward_batch=20, reward_update=50)
 
 
-def preset(name: str, other: str = ""):
-    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value and
-    the other tasks' default (`other` where that is derived from other flags)."""
+def from_preset(name: str, other: str = ""):
+    """tyro annotation of a flag whose default comes from the presets: --help shows each env's value, the other
+    tasks' default (`other` where that is derived from other flags) and --preset small's value."""
     values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
     hint = ", ".join(values + [f"other tasks {other or YAML_DEFAULTS[name]}"]) if values else other
+    hint = hint or str(YAML_DEFAULTS[name])
+    if name in SMALL:
+        hint += f"; --preset small: {SMALL[name]}"
     return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
                          help_behavior_hint=f"(default: {hint})")
 
@@ -87,20 +95,23 @@ class Args:
     """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
     seed: int = 1
     """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
+    preset: Literal["paper", "small"] = "paper"
+    """scale: paper (the dissertation's section 4.1 commands for walker_walk and quadruped_walk, BPref's defaults
+    elsewhere) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions of 20: minutes on one CPU core)"""
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
-    num_unsup_steps: Annotated[Optional[int], preset("num_unsup_steps")] = None
+    num_unsup_steps: Annotated[Optional[int], from_preset("num_unsup_steps")] = None
     """steps of state-entropy pre-training after the seed steps"""
-    num_train_steps: Annotated[Optional[int], preset("num_train_steps")] = None
+    num_train_steps: Annotated[Optional[int], from_preset("num_train_steps")] = None
     """total environment steps"""
-    num_interact: Annotated[Optional[int], preset("num_interact")] = None
+    num_interact: Annotated[Optional[int], from_preset("num_interact")] = None
     """environment steps between feedback sessions after the first"""
-    max_feedback: Annotated[Optional[int], preset("max_feedback")] = None
+    max_feedback: Annotated[Optional[int], from_preset("max_feedback")] = None
     """query budget: total number of queries asked, skipped ones included"""
-    reward_batch: Annotated[Optional[int], preset("reward_batch", "max_feedback // 10")] = None
+    reward_batch: Annotated[Optional[int], from_preset("reward_batch", "max_feedback // 10")] = None
     """queries per feedback session; BPref's scripts scale it with the budget (max_feedback // 10, ten sessions):
     --reward-batch 50 for 500 labels"""
-    reward_update: Annotated[Optional[int], preset("reward_update")] = None
+    reward_update: Annotated[Optional[int], from_preset("reward_update")] = None
     """maximum reward-training epochs per session, early stop at 97% training accuracy"""
     reward_lr: float = 3e-4
     """Adam learning rate of the reward ensemble"""
@@ -122,15 +133,15 @@ class Args:
     """skip-threshold factor of the mean segment return (0: never skip)"""
     teacher_eps_equal: float = 0.0
     """equal-threshold factor of the mean segment return (0: never 'equal')"""
-    actor_lr: Annotated[Optional[float], preset("actor_lr")] = None
+    actor_lr: Annotated[Optional[float], from_preset("actor_lr")] = None
     """actor Adam learning rate"""
-    critic_lr: Annotated[Optional[float], preset("critic_lr")] = None
+    critic_lr: Annotated[Optional[float], from_preset("critic_lr")] = None
     """critic Adam learning rate"""
     alpha_lr: float = 1e-4
     """temperature Adam learning rate"""
-    batch_size: int = 1024
+    batch_size: Annotated[Optional[int], from_preset("batch_size")] = None
     """SAC minibatch size"""
-    hidden_dim: int = 1024
+    hidden_dim: Annotated[Optional[int], from_preset("hidden_dim")] = None
     """hidden units of the actor and critic MLPs"""
     hidden_depth: int = 2
     """hidden layers of the actor and critic MLPs"""
@@ -150,7 +161,7 @@ class Args:
     """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
     num_eval_episodes: int = 10
     """episodes per evaluation, deterministic policy, on a separate env"""
-    replay_buffer_capacity: Annotated[Optional[int], preset("replay_buffer_capacity", "num_train_steps")] = None
+    replay_buffer_capacity: Annotated[Optional[int], from_preset("replay_buffer_capacity", "num_train_steps")] = None
     """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
     """reproduce BPref's behaviour-changing quirks (README); --no-bpref-quirks for the corrected behaviour"""
@@ -212,10 +223,10 @@ VARIANT = Path(__file__).stem
 
 
 def resolve(args: Args) -> Args:
-    """Fills every flag the user did not give: env preset, then BPref's defaults, then derived values."""
-    preset = PRESETS.get(args.env, YAML_DEFAULTS)
-    filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
-    args = dataclasses.replace(args, **filled)
+    """Fills every flag the user did not give: --preset small, then the env's preset, then BPref's defaults, then
+    derived values."""
+    for values in (SMALL if args.preset == "small" else {}, PRESETS.get(args.env, {}), YAML_DEFAULTS):
+        args = dataclasses.replace(args, **{k: v for k, v in values.items() if getattr(args, k) is None})
     if args.reward_batch is None:
         args = dataclasses.replace(args, reward_batch=args.max_feedback // 10)
     if args.replay_buffer_capacity is None:

@@ -42,14 +42,22 @@ PRESETS = {
     "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_unsup_steps=9000),
     "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=9000),
 }
-YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000)
+YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000, hidden_dim=1024,
+                     batch_size=1024)
+# --preset small: PEBBLE at a scale one CPU core runs in minutes (docs/learning.md). It sets only what differs from
+# the paper scale; the seed steps (1000), the evaluation (every 10k steps, 10 episodes) and the env's learning rates
+# stay as they are, the replay capacity follows num_train_steps (60k), and any flag given on the command line wins.
+SMALL = dict(hidden_dim=256, batch_size=256, num_train_steps=60_000, num_unsup_steps=9000)
 
 
-def preset(name: str, other: str = ""):
-    """tyro annotation of a flag whose default comes from the env's preset: --help shows each preset's value and
-    the other tasks' default (`other` where that is derived from other flags)."""
+def from_preset(name: str, other: str = ""):
+    """tyro annotation of a flag whose default comes from the presets: --help shows each env's value, the other
+    tasks' default (`other` where that is derived from other flags) and --preset small's value."""
     values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
     hint = ", ".join(values + [f"other tasks {other or YAML_DEFAULTS[name]}"]) if values else other
+    hint = hint or str(YAML_DEFAULTS[name])
+    if name in SMALL:
+        hint += f"; --preset small: {SMALL[name]}"
     return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
                          help_behavior_hint=f"(default: {hint})")
 
@@ -60,21 +68,24 @@ class Args:
     """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
     seed: int = 1
     """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
+    preset: Literal["paper", "small"] = "paper"
+    """scale: paper (the dissertation's section 4.1 commands for walker_walk and quadruped_walk, BPref's defaults
+    elsewhere) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions of 20: minutes on one CPU core)"""
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
-    num_unsup_steps: Annotated[Optional[int], preset("num_unsup_steps")] = None
+    num_unsup_steps: Annotated[Optional[int], from_preset("num_unsup_steps")] = None
     """steps of state-entropy pre-training after the seed steps"""
-    num_train_steps: Annotated[Optional[int], preset("num_train_steps")] = None
+    num_train_steps: Annotated[Optional[int], from_preset("num_train_steps")] = None
     """total environment steps"""
-    actor_lr: Annotated[Optional[float], preset("actor_lr")] = None
+    actor_lr: Annotated[Optional[float], from_preset("actor_lr")] = None
     """actor Adam learning rate"""
-    critic_lr: Annotated[Optional[float], preset("critic_lr")] = None
+    critic_lr: Annotated[Optional[float], from_preset("critic_lr")] = None
     """critic Adam learning rate"""
     alpha_lr: float = 1e-4
     """temperature Adam learning rate"""
-    batch_size: int = 1024
+    batch_size: Annotated[Optional[int], from_preset("batch_size")] = None
     """SAC minibatch size"""
-    hidden_dim: int = 1024
+    hidden_dim: Annotated[Optional[int], from_preset("hidden_dim")] = None
     """hidden units of the actor and critic MLPs"""
     hidden_depth: int = 2
     """hidden layers of the actor and critic MLPs"""
@@ -94,7 +105,7 @@ class Args:
     """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
     num_eval_episodes: int = 10
     """episodes per evaluation, deterministic policy, on a separate env"""
-    replay_buffer_capacity: Annotated[Optional[int], preset("replay_buffer_capacity", "num_train_steps")] = None
+    replay_buffer_capacity: Annotated[Optional[int], from_preset("replay_buffer_capacity", "num_train_steps")] = None
     """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
     """BPref's running-std quirk of the pre-training normaliser (README); --no-bpref-quirks for the corrected one"""
@@ -129,9 +140,10 @@ VARIANT = Path(__file__).stem
 
 
 def resolve(args: Args) -> Args:
-    """Fills every flag the user did not give: env preset, then BPref's defaults, then derived values."""
-    preset = PRESETS.get(args.env, YAML_DEFAULTS)
-    args = dataclasses.replace(args, **{k: v for k, v in preset.items() if getattr(args, k) is None})
+    """Fills every flag the user did not give: --preset small, then the env's preset, then BPref's defaults, then
+    derived values."""
+    for values in (SMALL if args.preset == "small" else {}, PRESETS.get(args.env, {}), YAML_DEFAULTS):
+        args = dataclasses.replace(args, **{k: v for k, v in values.items() if getattr(args, k) is None})
     if args.replay_buffer_capacity is None:
         args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
     return args

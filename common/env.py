@@ -67,3 +67,19 @@ class DMCEnv:
         mujoco.mj_forward(m, d)
         self._env._step_count, self._env._reset_next_step = state["step_count"], state["reset_next_step"]
         self._env.task.random.set_state(state["task_random"])
+
+
+def random_policy_returns(name: str, seeds, episodes: int) -> list:
+    """True returns of uniformly random actions on the scripts' evaluation env of each seed (seed + 1,000,000):
+    the floor a learning curve is read against (benchmarks/learning.py, tests/test_learning.py)."""
+    returns = []
+    for seed in seeds:
+        env, rng = DMCEnv(name, seed + 1_000_000), np.random.default_rng(seed)
+        for _ in range(episodes):
+            env.reset()
+            done, total = False, 0.0
+            while not done:
+                _, reward, done = env.step(rng.uniform(-1.0, 1.0, env.act_dim))
+                total += reward
+            returns.append(total)
+    return returns

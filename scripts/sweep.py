@@ -23,6 +23,7 @@ from common.rundir import DONE, run_dir_for  # noqa: E402
 
 EXIT_PREEMPTED = 75  # common.checkpoint.EXIT_PREEMPTED (not imported: that module imports torch)
 SAC = "sac_true_reward"
+KNOWN = {"uniform", "minmax_kmeans", "fixed_centroids", "extreme_disagreement", "disagreement", "entropy", "kcenter", SAC}
 
 
 class Cell(NamedTuple):
@@ -129,11 +130,9 @@ def main(argv=None):
     p.add_argument("--job-name", default="cleanpebble")
     p.add_argument("--sbatch", action="append", default=[], help="slurm: extra #SBATCH line, e.g. --partition=gpu")
     opts = p.parse_args(argv)
-    known = {"uniform", "minmax_kmeans", "fixed_centroids", "extreme_disagreement", "disagreement", "entropy", "kcenter",
-             SAC}
-    unknown = sorted(set(opts.variants) - known)
+    unknown = sorted(set(opts.variants) - KNOWN)
     if unknown or any(b <= 0 for b in opts.budgets):
-        p.error(f"unknown variants {unknown} (known: {sorted(known)})" if unknown else "budgets must be positive")
+        p.error(f"unknown variants {unknown} (known: {sorted(KNOWN)})" if unknown else "budgets must be positive")
     cell_list = cells(opts.envs, opts.variants, opts.budgets, opts.seeds)
     if opts.mode == "slurm":
         print(slurm_script(cell_list, opts, extra), end="")

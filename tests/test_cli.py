@@ -1,4 +1,6 @@
 """Flags, presets, bad input (one-line error before training, nothing written), run-directory safety."""
+import importlib
+
 import pytest
 import tyro
 
@@ -38,6 +40,38 @@ def test_given_flags_win_over_presets_and_the_budget_leaves_sessions_of_100():
     a = parse("--env", "quadruped_walk", "--max-feedback", "500", "--actor-lr", "3e-4")
     assert a.max_feedback == 500 and a.reward_batch == 100 and a.actor_lr == 3e-4 and a.critic_lr == 1e-4
     assert parse("--max-feedback", "500", "--reward-batch", "50").reward_batch == 50  # BPref's scripts
+
+
+@pytest.mark.parametrize("script", ["pebble_uniform", "sac_true_reward"])
+def test_preset_small_is_the_cpu_scale_and_given_flags_still_win(script):
+    mod = importlib.import_module(script)
+    a = mod.resolve(tyro.cli(mod.Args, args=["--preset", "small"]))
+    assert (a.hidden_dim, a.hidden_depth, a.batch_size, a.num_train_steps, a.replay_buffer_capacity) == \
+        (256, 2, 256, 60_000, 60_000)
+    assert (a.num_seed_steps, a.num_unsup_steps, a.eval_frequency, a.num_eval_episodes) == (1000, 9000, 10_000, 10)
+    assert (a.actor_lr, a.critic_lr) == (5e-4, 5e-4)  # walker_walk's own learning rates
+    given = mod.resolve(tyro.cli(mod.Args, args=["--preset", "small", "--batch-size", "1024", "--hidden-dim", "64",
+                                                   "--num-train-steps", "80000", "--env", "cheetah_run"]))
+    assert (given.batch_size, given.hidden_dim, given.num_train_steps, given.replay_buffer_capacity) == \
+        (1024, 64, 80_000, 80_000)
+    assert given.actor_lr == 1e-4 and given.num_unsup_steps == 9000  # other tasks: yaml rates, small's schedule
+    paper = mod.resolve(tyro.cli(mod.Args, args=[]))
+    assert (paper.preset, paper.hidden_dim, paper.batch_size, paper.num_train_steps) == ("paper", 1024, 1024, 500_000)
+
+
+def test_preset_small_holds_nine_sessions_of_20():
+    a = parse("--preset", "small")
+    assert (a.max_feedback, a.reward_batch, a.reward_update, a.num_interact) == (180, 20, 50, 6000)
+    assert pu.session_schedule(a) == [(step, 20) for step in range(10_000, 58_001, 6000)]
+    assert parse("--preset", "small", "--max-feedback", "100").reward_batch == 20  # sessions stay 20 queries
+
+
+def test_help_names_the_small_value_of_each_flag():
+    text = " ".join(run_script("pebble_uniform.py", "--help").stdout.replace("│", " ").split())
+    for flag, value in (("--batch-size", "256"), ("--hidden-dim", "256"), ("--num-interact", "6000")):
+        start = text.index(f"{flag} INT")
+        default = text[start:text.index(")", text.index("(default:", start))]
+        assert default.endswith(f"; --preset small: {value}"), default
 
 
 def test_other_envs_take_bpref_yaml_defaults():
