@@ -129,7 +129,7 @@ def table(runs: list, steps: list, random_returns: list, wall: float, commands: 
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="walker_walk")
     p.add_argument("--preset", default="small", choices=["small", "paper"])
@@ -151,6 +151,11 @@ def main(argv=None) -> int:
     unknown = sorted(set(opts.variants) - sweep.KNOWN)
     if unknown:
         p.error(f"unknown variants {unknown} (known: {sorted(sweep.KNOWN)})")
+    return opts
+
+
+def main(argv=None) -> int:
+    opts = parse_args(argv)
     runs = planned(opts)
     todo = [r for r in runs if not (r[3] / DONE).exists()]
     invocation = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
