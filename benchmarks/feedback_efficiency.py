@@ -1,8 +1,9 @@
 """Feedback efficiency: how well the reward model learns from the labels each query selector picks.
 
-    python benchmarks/feedback_efficiency.py                 # 2 envs x 6 selectors x budgets 500, 1000 x 5 seeds
+    python benchmarks/feedback_efficiency.py                 # 2 envs x 11 arms x budgets 500, 1000 x 5 seeds
     python benchmarks/feedback_efficiency.py --quick --out bench-out/fe-quick
-    python benchmarks/feedback_efficiency.py --env walker_walk --selectors uniform minmax_kmeans --seeds 5
+    python benchmarks/feedback_efficiency.py --env walker_walk --arms uniform minmax_kmeans --seeds 5
+    python benchmarks/feedback_efficiency.py --reward-batch 0  # BPref's scripts: ten sessions of budget / 10
 
 A cheap, honest proxy for the part of PEBBLE the selectors change. It never trains a policy between
 sessions, so it cannot show how the queries shape exploration, which full runs capture.
@@ -12,8 +13,13 @@ runs briefly with small networks, saving actor snapshots, and each snapshot, plu
 out a few episodes with its stochastic policy. The pool is generated once, cached under --data
 (git-ignored), and its provenance (commands, seeds, snapshot steps, episode returns) is saved beside it.
 
-Protocol, the same for every selector and paired by seed:
-  - ten sessions of reward_batch = budget / 10 queries from the pool;
+An arm is a selector with its flags (ARMS): every selector of the scripts with the pebble ensemble, both
+readings of what the clustering selectors cluster (--cluster-features first / pair), and Diverse Minmax KMeans
+with each of the three ensembles (pebble, diverse, diverse-literal).
+
+Protocol, the same for every arm and paired by seed:
+  - sessions of --reward-batch queries (default 100, the dissertation's section 4.1: 500 labels are 5 sessions,
+    1000 are 10; 0 gives BPref's scripts' budget / 10, ten sessions), the last one clipped to the budget;
   - candidates drawn as the scripts draw them, the first session uniform;
   - labels from the B-Pref teacher (oracle by default, any teacher by flag);
   - the reward ensemble trained after each session by the scripts' own train_reward;
@@ -28,10 +34,12 @@ After every session it measures, on a fixed held-out set of segment pairs from t
   - the selection time.
 
 Output under --out:
-  - {env}/{selector}_feedback{budget}_seed{seed}.csv;
+  - {env}/{arm}_feedback{budget}_seed{seed}.csv;
   - accuracy.png/.pdf (mean and 95% bootstrap CI over seeds against labels used);
-  - results.md: per selector, the labels needed to reach the accuracy uniform reaches with the largest
-    budget, and the final metrics.
+  - results.md: per arm, the labels needed to reach the accuracy uniform reaches with the largest budget,
+    and the final metrics; then the dissertation's two claims, each as a paired difference of final accuracy
+    with its 95% bootstrap CI: (a) minmax k-means at 1000 labels against uniform at 1000, (b) minmax k-means
+    at 500 labels against uniform at 1000.
 """
 import argparse
 import concurrent.futures
@@ -56,6 +64,16 @@ from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
 
 SELECTORS = ["uniform", "disagreement", "entropy", "kcenter", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
+# arm: (selector, flags of its script). The --ensemble of the benchmark applies where an arm names none.
+ARMS = {
+    **{s: (s, {}) for s in SELECTORS[:5]},
+    "fixed_centroids": ("fixed_centroids", dict(cluster_features="first")),
+    "fixed_centroids_pair": ("fixed_centroids", dict(cluster_features="pair")),
+    "minmax_kmeans": ("minmax_kmeans", dict(cluster_features="first")),
+    "minmax_kmeans_pair": ("minmax_kmeans", dict(cluster_features="pair")),
+    "minmax_kmeans_diverse": ("minmax_kmeans", dict(cluster_features="first", ensemble="diverse")),
+    "minmax_kmeans_literal": ("minmax_kmeans", dict(cluster_features="first", ensemble="diverse-literal")),
+}
 CPU = torch.device("cpu")
 FULL = dict(steps=30000, hidden=256, batch=256, snapshots=6, episodes=5, seed_steps=1000, unsup=2000)
 QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_steps=500, unsup=1000)
@@ -196,16 +214,24 @@ def return_gap(queries) -> float:
     return float(np.abs(t1 - t2).mean())
 
 
-def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None, projection=None) -> list:
-    """Ten sessions with one selector; one row of metrics per session."""
+def session_sizes(budget: int, reward_batch: int) -> list:
+    """Queries of each session: reward_batch (0: budget // 10) until the budget is spent, the last one clipped."""
+    batch = reward_batch or budget // 10
+    return [min(batch, budget - start) for start in range(0, budget, batch)]
+
+
+def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, projection=None) -> list:
+    """The sessions of one arm; one row of metrics per session."""
+    selector, flags = ARMS[arm]
     module = importlib.import_module(f"pebble_{selector}")
-    overrides = dict(max_feedback=budget, reward_batch=budget // 10, segment=opts.segment, precision=opts.precision,
+    sizes = session_sizes(budget, opts.reward_batch)
+    overrides = dict(max_feedback=budget, reward_batch=sizes[0], segment=opts.segment, precision=opts.precision,
                      teacher_beta=opts.teacher_beta, teacher_gamma=opts.teacher_gamma,
                      teacher_eps_mistake=opts.teacher_eps_mistake, teacher_eps_skip=opts.teacher_eps_skip,
                      teacher_eps_equal=opts.teacher_eps_equal)
     if opts.ensemble != "script":
         overrides["ensemble"] = opts.ensemble
-    args = module.resolve(module.Args(env=opts.env_name, **overrides))
+    args = module.resolve(module.Args(env=opts.env_name, **{**overrides, **flags}))
     if opts.reward_update:
         args = module.dataclasses.replace(args, reward_update=opts.reward_update)
     test = test if test is not None else test_pairs(data, args.segment, opts.test_pairs)
@@ -220,8 +246,7 @@ def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None,
                       args.teacher_eps_equal)
     mean_segment_return = float(data["rewards"].sum(1).mean()) * args.segment / data["inputs"].shape[1]
     rows, total, labeled = [], 0, 0
-    for session in range(10):
-        n = min(args.reward_batch, budget - total)
+    for session, n in enumerate(sizes):
         teacher.set_thresholds(mean_segment_return, session == 0, args.bpref_quirks)
         t = time.perf_counter()
         if session == 0:
@@ -240,8 +265,33 @@ def protocol(selector: str, data: dict, budget: int, seed: int, opts, test=None,
 
 
 # ---------------------------------------------------------------------------------------------- report
-def report(results: dict, out: Path, selectors, budgets) -> str:
-    """results[(env, selector, budget)] = list over seeds of row lists. Writes the figure, returns Markdown."""
+COLOURS = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728")))
+STYLES = {"pair": "--", "diverse": "-.", "literal": ":"}  # an arm's line: its selector's colour, its flags' dash
+
+
+def paired(results: dict, a: tuple, b: tuple) -> str:
+    """Mean over seeds of final accuracy of cell a minus cell b (same seeds), with its 95% bootstrap CI."""
+    if not results.get(a) or len(results[a]) != len(results.get(b, [])):
+        return "-"
+    delta = np.array([ra[-1]["accuracy"] - rb[-1]["accuracy"] for ra, rb in zip(results[a], results[b])])
+    return "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *bootstrap_ci(delta, np.mean))
+
+
+def claims(results: dict, envs) -> list:
+    """The dissertation's two claims for every minmax k-means arm, as paired differences (Markdown lines)."""
+    arms = sorted({k[1] for k in results if k[1].startswith("minmax_kmeans")}, key=list(ARMS).index)
+    lines = ["### The dissertation's claims", "",
+             "Final held-out accuracy, paired by seed, mean [95% bootstrap CI]; a claim holds where the CI is above 0.",
+             "", "| env | arm | (a) minmax@1000 - uniform@1000 | (b) minmax@500 - uniform@1000 |", "|---|---|---|---|"]
+    for env in envs:
+        for arm in arms:
+            lines.append(f"| {env} | {arm} | {paired(results, (env, arm, 1000), (env, 'uniform', 1000))} | "
+                         f"{paired(results, (env, arm, 500), (env, 'uniform', 1000))} |")
+    return lines + [""]
+
+
+def report(results: dict, out: Path, arms, budgets) -> str:
+    """results[(env, arm, budget)] = list over seeds of row lists. Writes the figure, returns Markdown."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -249,47 +299,45 @@ def report(results: dict, out: Path, selectors, budgets) -> str:
 
     envs = sorted({k[0] for k in results})
     fig, axes = plt.subplots(len(envs), len(budgets), figsize=(5.5 * len(budgets), 4 * len(envs)), squeeze=False)
-    colours = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728")))
     lines = []
     for i, env in enumerate(envs):
         top = max(budgets)
         ref = results.get((env, "uniform", top))
         target = float(np.mean([rows[-1]["accuracy"] for rows in ref])) if ref else float("nan")
         lines += [f"### {env}", "", f"Target: uniform's mean accuracy with {top} labels = {target:.3f}.", "",
-                  "| selector | budget | seeds | labels to reach target | final accuracy [95% CI] | vs uniform, paired "
+                  "| arm | budget | seeds | labels to reach target | final accuracy [95% CI] | vs uniform, paired "
                   "[95% CI] | Spearman | Pearson | log-loss | diversity | return gap | select time |", "|" + "---|" * 12]
         for j, budget in enumerate(budgets):
             ax = axes[i, j]
-            for selector in selectors:
-                seeds = results.get((env, selector, budget))
+            for arm in arms:
+                seeds = results.get((env, arm, budget))
                 if not seeds:
                     continue
                 x = np.array([r["labels_used"] for r in seeds[0]])
                 acc = np.array([[r["accuracy"] for r in rows] for rows in seeds])
                 ci = np.array(bootstrap_ci(acc, lambda a: a.mean(0))).T
-                ax.plot(x, acc.mean(0), color=colours.get(selector), label=f"{selector} ({len(seeds)} seeds)")
-                ax.fill_between(x, ci[:, 0], ci[:, 1], color=colours.get(selector), alpha=0.15, linewidth=0)
-                mean = acc.mean(0)
-                reached = np.flatnonzero(mean >= target)
+                colour = COLOURS[ARMS[arm][0]]
+                style = next((v for k, v in STYLES.items() if arm.endswith(k)), "-")
+                ax.plot(x, acc.mean(0), color=colour, linestyle=style, label=f"{arm} ({len(seeds)} seeds)")
+                ax.fill_between(x, ci[:, 0], ci[:, 1], color=colour, alpha=0.1, linewidth=0)
+                reached = np.flatnonzero(acc.mean(0) >= target)
                 final = acc[:, -1]
                 lo, hi = bootstrap_ci(final, np.mean)
                 col = lambda key: np.mean([rows[-1][key] for rows in seeds])
-                later = lambda key: np.mean([[r[key] for r in rows[1:]] for rows in seeds])  # the selector's sessions
-                base_seeds = results.get((env, "uniform", budget), [])
-                paired = "-"
-                if selector != "uniform" and len(base_seeds) == len(seeds):
-                    delta = final - np.array([rows[-1]["accuracy"] for rows in base_seeds])
-                    paired = "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *bootstrap_ci(delta, np.mean))
-                lines.append(f"| {selector} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
-                             f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {paired} | {col('spearman'):.3f} | "
+                later = lambda key: np.mean([[r[key] for r in rows[1:]] for rows in seeds])  # the arm's own sessions
+                vs = "-" if arm == "uniform" else paired(results, (env, arm, budget), (env, "uniform", budget))
+                lines.append(f"| {arm} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
+                             f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {vs} | {col('spearman'):.3f} | "
                              f"{col('pearson'):.3f} | {col('logloss'):.3f} | {later('diversity'):.1f} | "
                              f"{later('return_gap'):.1f} | {later('select_time'):.2f} s |")
             ax.set_title(f"{env}, budget {budget}")
             ax.set_xlabel("labels used")
             ax.set_ylabel("held-out preference accuracy")
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=7, loc="lower right")
+            ax.legend(fontsize=6, loc="lower right")
         lines.append("")
+    if {500, 1000} <= set(budgets):
+        lines += claims(results, envs)
     fig.tight_layout()
     for ext in ("png", "pdf"):
         fig.savefig(out / f"accuracy.{ext}", dpi=130)
@@ -305,13 +353,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("bench-out/feedback_efficiency"))
     p.add_argument("--data", type=Path, default=ROOT / ".cache" / "feedback_efficiency")
     p.add_argument("--env", nargs="+", default=None, help="envs (default walker_walk quadruped_walk)")
-    p.add_argument("--selectors", nargs="+", default=SELECTORS, choices=SELECTORS)
+    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), help="selectors with their flags")
+    p.add_argument("--reward-batch", type=int, default=None,
+                   help="queries per session (default 100, the dissertation's; --quick: 20; 0: budget / 10, BPref's)")
     p.add_argument("--budgets", nargs="+", type=int, default=None, help="default 500 1000 (quick: 100)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 5, quick: 2)")
     p.add_argument("--segment", type=int, default=None, help="segment length (default 50; --quick: 25)")
     p.add_argument("--test-pairs", type=int, default=None, help="held-out pairs (default 1000; --quick: 300)")
     p.add_argument("--ensemble", choices=["pebble", "diverse", "script"], default="pebble",
-                   help="one ensemble for every selector (default) or each script's own default")
+                   help="one ensemble for every arm that names none (default pebble) or each script's own default")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
                    help="the scripts' --precision for the reward ensemble; bf16 (default) halves the runtime here, "
                         "fp32 is the scripts' default (README: both measured)")
@@ -328,19 +378,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     opts.segment = opts.segment or (25 if opts.quick else 50)
     opts.test_pairs = opts.test_pairs or (300 if opts.quick else 1000)
     opts.env_name = opts.env[0]
-    if any(b < 10 or b % 10 for b in opts.budgets):
-        p.error("budgets must be positive multiples of 10 (ten sessions)")
+    opts.reward_batch = (20 if opts.quick else 100) if opts.reward_batch is None else opts.reward_batch
+    if opts.reward_batch < 0 or any(b < 10 or b % 10 for b in opts.budgets):
+        p.error("budgets must be positive multiples of 10 and --reward-batch >= 0")
+    if "uniform" not in opts.arms:
+        p.error("--arms must include uniform, the baseline every arm is paired with")
     return opts
 
 
 def run_cell(task: tuple) -> tuple:
     """One protocol run in a worker process (one torch thread: workers never fight over cores)."""
     torch.set_num_threads(1)
-    env, selector, budget, seed, data, opts = task
+    env, arm, budget, seed, data, opts = task
     opts.env_name = env
     test = test_pairs(data, opts.segment, opts.test_pairs)
     t = time.time()
-    rows = protocol(selector, data, budget, seed, opts, test, Projection(pair_features(test)))
+    rows = protocol(arm, data, budget, seed, opts, test, Projection(pair_features(test)))
     return task[:4], rows, time.time() - t
 
 
@@ -358,20 +411,20 @@ def main(argv=None) -> int:
             list(pool.map(make_pool, missing))
         print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
     data = {env: load_data(env, opts.data, opts.quick) for env in opts.env}
-    tasks = [(env, selector, budget, seed, data[env], opts) for env in opts.env for budget in opts.budgets
-             for selector in opts.selectors for seed in range(opts.seeds)]
+    tasks = [(env, arm, budget, seed, data[env], opts) for env in opts.env for budget in opts.budgets
+             for arm in opts.arms for seed in range(opts.seeds)]
     tasks.sort(key=lambda t: (-t[2], t[0] != "quadruped_walk"))  # longest first (stable): the workers end together
     results = {}
     with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=spawn) as pool:
-        for (env, selector, budget, seed), rows, seconds in pool.map(run_cell, tasks):
-            results.setdefault((env, selector, budget), []).append(rows)
+        for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, tasks):
+            results.setdefault((env, arm, budget), []).append(rows)
             (opts.out / env).mkdir(exist_ok=True)
-            path = opts.out / env / f"{selector}_feedback{budget}_seed{seed}.csv"
+            path = opts.out / env / f"{arm}_feedback{budget}_seed{seed}.csv"
             path.write_text(",".join(rows[0]) + "\n" + "\n".join(",".join(str(v) for v in r.values()) for r in rows)
                             + "\n")
-            print(f"{env} {selector} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
+            print(f"{env} {arm} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
                   f"({time.time() - start:.0f} s so far)", file=sys.stderr)
-    text = report(results, opts.out, opts.selectors, opts.budgets)
+    text = report(results, opts.out, opts.arms, opts.budgets)
     (opts.out / "results.md").write_text(text + "\n")
     print(text)
     print(f"total {time.time() - start:.0f} s", file=sys.stderr)

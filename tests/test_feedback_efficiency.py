@@ -23,15 +23,52 @@ def linear_pool():
 
 
 def opts(*argv):
-    return fe.parse_args(["--segment", "10", "--reward-update", "20", *argv])
+    return fe.parse_args(["--segment", "10", "--reward-update", "20", "--reward-batch", "10", *argv])
 
 
-@pytest.mark.parametrize("selector", fe.SELECTORS)
-def test_every_selector_learns_a_linear_reward_above_90_percent(linear_pool, selector):
-    rows = fe.protocol(selector, linear_pool, budget=100, seed=0, opts=opts())
+@pytest.mark.parametrize("arm", fe.ARMS)
+def test_every_arm_learns_a_linear_reward_above_90_percent(linear_pool, arm):
+    rows = fe.protocol(arm, linear_pool, budget=100, seed=0, opts=opts())
     acc = [r["accuracy"] for r in rows]
     assert len(rows) == 10 and rows[-1]["labels_used"] == 100
     assert acc[-1] > 0.9 and acc[-1] > acc[0], acc
+
+
+@pytest.mark.parametrize("budget,reward_batch,sizes", [(500, 100, [100] * 5), (1000, 100, [100] * 10),
+                                                        (500, 0, [50] * 10), (250, 100, [100, 100, 50]),
+                                                        (50, 100, [50])])
+def test_sessions_follow_the_dissertation_and_bprefs_protocol_is_one_flag_away(budget, reward_batch, sizes):
+    assert fe.session_sizes(budget, reward_batch) == sizes
+
+
+def test_default_protocol_is_sessions_of_100(linear_pool):
+    assert fe.parse_args([]).reward_batch == 100 and fe.parse_args(["--reward-batch", "0"]).reward_batch == 0
+    rows = fe.protocol("uniform", linear_pool, budget=300, seed=0,
+                       opts=fe.parse_args(["--segment", "10", "--reward-update", "5"]))
+    assert [r["labels_used"] for r in rows] == [100, 200, 300]
+
+
+def test_arms_pass_their_flags_to_the_scripts(linear_pool, monkeypatch):
+    module = importlib.import_module("pebble_minmax_kmeans")
+    seen = []
+    original = module.select_queries
+    monkeypatch.setattr(module, "select_queries", lambda pool, model, prefs, n, args, rng: seen.append(
+        (args.cluster_features, args.ensemble, model.dropout_when_predicting)) or original(pool, model, prefs, n, args, rng))
+    for arm in ("minmax_kmeans", "minmax_kmeans_pair", "minmax_kmeans_diverse", "minmax_kmeans_literal"):
+        fe.protocol(arm, linear_pool, budget=20, seed=0, opts=opts())
+    assert seen == [("first", "pebble", False), ("pair", "pebble", False), ("first", "diverse", False),
+                    ("first", "diverse-literal", True)]
+
+
+def test_claims_are_paired_differences_against_uniform_at_1000():
+    rows = lambda accs: [[{"accuracy": a}] for a in accs]
+    results = {("walker_walk", "uniform", 1000): rows([0.80, 0.90, 0.85]),
+               ("walker_walk", "minmax_kmeans", 1000): rows([0.82, 0.93, 0.86]),
+               ("walker_walk", "minmax_kmeans", 500): rows([0.70, 0.80, 0.75])}
+    text = "\n".join(fe.claims(results, ["walker_walk"]))
+    line = next(x for x in text.splitlines() if x.startswith("| walker_walk | minmax_kmeans |"))
+    a, b = line.split(" | ")[2:4]
+    assert a.startswith("+0.020 [+0.010, +0.030]") and b.startswith("-0.100 [-0.100, -0.100]")
 
 
 def test_protocol_is_deterministic_and_paired_across_selectors(linear_pool):
@@ -70,11 +107,11 @@ def test_quick_mode_end_to_end(tmp_path):
                           timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     csvs = sorted((out / "walker_walk").glob("*.csv"))
-    assert len(csvs) == len(fe.SELECTORS) * 2 and all(len(p.read_text().splitlines()) == 11 for p in csvs)
+    assert len(csvs) == len(fe.ARMS) * 2 and all(len(p.read_text().splitlines()) == 6 for p in csvs)  # 5 x 20
     table = (out / "results.md").read_text()
     assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in table
     rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [r[0] for r in rows] == ["| " + s for s in fe.SELECTORS]
+    assert [r[0] for r in rows] == ["| " + s for s in fe.ARMS]
     assert rows[0][5] == "-" and all(r[5].startswith(("+", "-0")) for r in rows[1:])  # paired deltas vs uniform
     assert all(float(r[10]) > 0 for r in rows)  # return gap of the chosen pairs
     provenance = json.loads((tmp_path / "data" / "quick" / "walker_walk" / "provenance.json").read_text())
