@@ -143,7 +143,7 @@ class Args:
     replay_buffer_capacity: Annotated[Optional[int], from_preset("replay_buffer_capacity", "num_train_steps")] = None
     """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
-    """reproduce BPref's behaviour-changing quirks (README); --no-bpref-quirks for the corrected behaviour"""
+    """reproduce BPref's behaviour-changing quirks (docs/algorithm.md); --no-bpref-quirks for the corrected behaviour"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
     cuda: bool = True
@@ -548,8 +548,8 @@ class RewardEnsemble(nn.Module):
 
     @torch.inference_mode()
     def segment_returns(self, sa: np.ndarray, chunk_rows: int = 10_000) -> np.ndarray:
-        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n). In chunks of about chunk_rows
-        (s, a) rows: on CPU one 100k-row pass is about 1.6x slower than ten of 10k rows."""
+        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n), in chunks of about chunk_rows
+        (s, a) rows (faster on CPU than one pass over all rows: docs/speed.md)."""
         self.train(self.dropout_when_predicting)
         step = max(1, chunk_rows // max(1, sa.shape[1]))
         chunks = [torch.as_tensor(sa[i:i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
@@ -728,7 +728,6 @@ EVAL_COLUMNS = ("step", "episode", "episode_reward", "episode_reward_std", "true
 SESSION_COLUMNS = ("step", "session", "queries", "labeled", "total_feedback", "labeled_feedback", "reward_accuracy",
                    "reward_epochs", "reward_pearson", "reward_spearman", "thres_skip", "thres_equal", "select_time",
                    "train_time", "relabel_time")
-TIMING_COLUMNS = ("duration", "sps", "wall_time", "select_time", "train_time", "relabel_time")
 
 
 def fail(message: str) -> None:

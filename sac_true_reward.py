@@ -108,7 +108,7 @@ class Args:
     replay_buffer_capacity: Annotated[Optional[int], from_preset("replay_buffer_capacity", "num_train_steps")] = None
     """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
-    """BPref's running-std quirk of the pre-training normaliser (README); --no-bpref-quirks for the corrected one"""
+    """BPref's running-std quirk of the pre-training normaliser (docs/algorithm.md); --no-bpref-quirks: corrected"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """matmul precision of the SAC networks (bf16: autocast, fp32 master weights)"""
     cuda: bool = True

@@ -364,7 +364,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="one ensemble for every arm that names none (default pebble) or each script's own default")
     p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
                    help="the scripts' --precision for the reward ensemble; bf16 (default) halves the runtime here, "
-                        "fp32 is the scripts' default (README: both measured)")
+                        "fp32 is the scripts' default (docs/feedback-efficiency.md: both measured)")
     p.add_argument("--reward-update", type=int, default=0,
                    help="override the reward-training epochs cap (0: the scripts' 50; --quick: 10)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes, one torch thread each")

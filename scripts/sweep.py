@@ -8,7 +8,7 @@ Variants are named by their script's suffix (uniform, minmax_kmeans, fixed_centr
 disagreement, entropy) or sac_true_reward (no feedback: one cell per env and seed, whatever the budgets).
 Flags after `--` go to every run. `list` prints one line per cell: its log file, a tab, its shell command;
 `--skip-done` leaves out cells whose run directory holds DONE. scripts/run_seeds.sh runs these lines.
-`slurm` writes an sbatch array script with one task per cell (see README, 'Running a sweep').
+`slurm` writes an sbatch array script with one task per cell (docs/sweeps.md).
 """
 import argparse
 import shlex

@@ -20,7 +20,7 @@ from conftest import ROOT
 
 SEED = 2
 FLAGS = ("--env cheetah_run --num-seed-steps 1000 --num-unsup-steps 0 --num-train-steps 10000 --num-interact 1000 "
-         "--max-feedback 300 --reward-batch 20 --reward-update 50 --hidden-dim 128 --batch-size 128 "
+         "--max-feedback 180 --reward-batch 20 --reward-update 50 --hidden-dim 128 --batch-size 128 "
          "--actor-lr 1e-3 --critic-lr 1e-3 --critic-tau 0.01 --critic-target-update-frequency 1 "
          "--eval-frequency 2000 --num-eval-episodes 2 --num-threads 1 --progress-every 0").split()
 LAST_EVALS = 3  # the bar is on the mean of the last three evaluations (steps 6000, 8000, 10000)
@@ -44,8 +44,8 @@ def runs(tmp_path_factory):
     for name, p in procs.items():
         assert p.returncode == 0, f"{name} run failed:\n{logs[name][-3000:]}"
     base = out / "cheetah_run"
-    dirs = {"oracle": base / "pebble_uniform" / "feedback300" / f"seed{SEED}",
-            "flipped": base / "pebble_uniform_flipped" / "feedback300" / f"seed{SEED}"}
+    dirs = {"oracle": base / "pebble_uniform" / "feedback180" / f"seed{SEED}",
+            "flipped": base / "pebble_uniform_flipped" / "feedback180" / f"seed{SEED}"}
     if script != str(ROOT / "pebble_uniform.py"):  # a copy names its run directory after itself
         stem = os.path.splitext(os.path.basename(script))[0]
         dirs = {k: base / d.parts[-3].replace("pebble_uniform", stem) / d.parts[-2] / d.parts[-1] for k, d in dirs.items()}
