@@ -8,7 +8,7 @@ workers than cores), each writing its log to {output-dir}/logs/. Resumable: a re
 directory holds DONE, and an unfinished cell resumes from its checkpoint. With --bf16 (the default) pebble_uniform
 also runs in bf16 (--precision bf16 --tag bf16) on the same seeds. A random policy (uniform actions) is evaluated
 on the scripts' evaluation env seeds for the reference line. Then plots/compare.py writes the curves and its
-results table to --out, and this script adds learning.md there: the return at the middle and the end of the
+results table to --out, and this script adds summary.md there: the return at the middle and the end of the
 run (mean, IQM and per seed), the reward correlation of the last feedback session and the wall time of each run.
 """
 import argparse
@@ -94,7 +94,7 @@ def fmt(x: float) -> str:
 
 
 def table(runs: list, steps: list, random_returns: list, wall: float, commands: str, missing=()) -> str:
-    """learning.md: per arm, the return at each of `steps` (mean, IQM, per seed) and the last session's
+    """summary.md: per arm, the return at each of `steps` (mean, IQM, per seed) and the last session's
     reward correlation; then every run's wall time."""
     import numpy as np
 
@@ -196,8 +196,8 @@ def main(argv=None) -> int:
     subprocess.run(compare, cwd=ROOT, check=True)
     steps = [args.num_train_steps // 2, args.num_train_steps]
     missing = [f"{r[1].name} seed {r[0].seed}" for r in todo]
-    (opts.out / "learning.md").write_text(table(finished, steps, random_returns, wall, invocation, missing))
-    print(f"wrote {opts.out / 'learning.md'} and the figures in {opts.out}")
+    (opts.out / "summary.md").write_text(table(finished, steps, random_returns, wall, invocation, missing))
+    print(f"wrote {opts.out / 'summary.md'} and the figures in {opts.out}")
     return 0
 
 

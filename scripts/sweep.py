@@ -69,28 +69,49 @@ SLURM = """#!/bin/bash
 #SBATCH --job-name={name}
 #SBATCH --array=0-{last}{throttle}
 #SBATCH --requeue
-#SBATCH --signal=USR1@{signal_seconds}
+#SBATCH --signal=B:USR1@{signal_seconds}
 #SBATCH --time={time}
-#SBATCH --cpus-per-task={cpus}
+#SBATCH --cpus-per-task={task_cpus}
 #SBATCH --mem={mem}
 #SBATCH --output={logs}/slurm_%A_%a.out
 #SBATCH --open-mode=append
 {extra_sbatch}
-# One array task per cell. USR1 (sent {signal_seconds} s before the time limit, to the srun step) makes the
-# script checkpoint and exit with status {preempted}; the task then requeues itself and resumes from its
-# checkpoint. A pre-empted task (--requeue) resumes the same way.
-CELLS=(
-{cells}
+# One array task per group of {per_task} cell(s), run side by side (they share the task's GPU, if any, and get
+# {cpus} thread(s) each). USR1 ({signal_seconds} s before the time limit, to this shell, which passes it on) makes
+# every run checkpoint and exit with status {preempted}; the task then requeues itself and each run resumes from
+# its checkpoint. A pre-empted task (--requeue) resumes the same way.
+TASKS=(
+{groups}
 )
 cd {root}
-read -r ENV SCRIPT BUDGET SEED <<< "${{CELLS[$SLURM_ARRAY_TASK_ID]}}"
-ARGS=(--env "$ENV" --seed "$SEED" --output-dir {output_dir} --num-threads {cpus})
-[ "$BUDGET" != 0 ] && ARGS+=(--max-feedback "$BUDGET")
-echo "task $SLURM_ARRAY_TASK_ID (restart ${{SLURM_RESTART_COUNT:-0}}): $SCRIPT ${{ARGS[*]}} {extra}"
-srun python "$SCRIPT" "${{ARGS[@]}}" {extra}
-status=$?
-if [ "$status" -eq {preempted} ]; then
+read -r -a CELLS <<< "${{TASKS[$SLURM_ARRAY_TASK_ID]}}"
+PIDS=()
+for CELL in "${{CELLS[@]}}"; do
+    IFS=, read -r ENV SCRIPT BUDGET SEED <<< "$CELL"
+    ARGS=(--env "$ENV" --seed "$SEED" --output-dir {output_dir} --num-threads {cpus})
+    [ "$BUDGET" != 0 ] && ARGS+=(--max-feedback "$BUDGET")
+    echo "task $SLURM_ARRAY_TASK_ID (restart ${{SLURM_RESTART_COUNT:-0}}): $SCRIPT ${{ARGS[*]}} {extra}"
+    python "$SCRIPT" "${{ARGS[@]}}" {extra} &
+    PIDS+=($!)
+done
+trap 'kill -USR1 "${{PIDS[@]}}" 2>/dev/null' USR1
+status=0
+preempted=0
+for PID in "${{PIDS[@]}}"; do
+    while true; do
+        wait "$PID"
+        s=$?
+        kill -0 "$PID" 2>/dev/null || break  # a trapped signal interrupts wait; the run goes on
+    done
+    if [ "$s" -eq {preempted} ]; then
+        preempted=1
+    elif [ "$s" -ne 0 ]; then
+        status=$s
+    fi
+done
+if [ "$preempted" = 1 ] && [ "$status" = 0 ]; then
     scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"
+    exit {preempted}
 fi
 exit "$status"
 """
@@ -99,14 +120,17 @@ exit "$status"
 def slurm_script(cell_list, opts, extra) -> str:
     logs = ROOT / opts.output_dir / "logs"  # the runs' output dir is relative to the repo (the script cd's there)
     logs.mkdir(parents=True, exist_ok=True)  # Slurm opens --output before the script runs: the folder must exist
-    lines = "\n".join(f"  \"{c.env} {script(c)} {c.budget} {c.seed}\"  # {i}" for i, c in enumerate(cell_list))
+    n = opts.jobs_per_gpu
+    groups = [cell_list[i:i + n] for i in range(0, len(cell_list), n)]
+    lines = "\n".join("  \"" + " ".join(f"{c.env},{script(c)},{c.budget},{c.seed}" for c in group) + f"\"  # {i}"
+                      for i, group in enumerate(groups))
     extra_sbatch = "\n".join(f"#SBATCH {x}" for x in opts.sbatch) + ("\n#SBATCH --gpus=%d" % opts.gpus if opts.gpus else "")
     return SLURM.format(invocation=" ".join(shlex.quote(a) for a in sys.argv), name=opts.job_name,
-                        last=len(cell_list) - 1, throttle=f"%{opts.max_parallel}" if opts.max_parallel else "",
-                        signal_seconds=opts.signal_seconds, time=opts.time, cpus=opts.cpus, mem=opts.mem,
-                        output_dir=shlex.quote(opts.output_dir), logs=shlex.quote(str(logs)), extra_sbatch=extra_sbatch, cells=lines,
-                        root=shlex.quote(str(ROOT)), extra=" ".join(shlex.quote(a) for a in extra),
-                        preempted=EXIT_PREEMPTED)
+                        last=len(groups) - 1, throttle=f"%{opts.max_parallel}" if opts.max_parallel else "",
+                        signal_seconds=opts.signal_seconds, time=opts.time, cpus=opts.cpus, task_cpus=opts.cpus * n,
+                        per_task=n, mem=opts.mem, output_dir=shlex.quote(opts.output_dir), logs=shlex.quote(str(logs)),
+                        extra_sbatch=extra_sbatch, groups=lines, root=shlex.quote(str(ROOT)),
+                        extra=" ".join(shlex.quote(a) for a in extra), preempted=EXIT_PREEMPTED)
 
 
 def main(argv=None):
@@ -127,10 +151,14 @@ def main(argv=None):
     p.add_argument("--mem", default="8G")
     p.add_argument("--gpus", type=int, default=0)
     p.add_argument("--max-parallel", type=int, default=0, help="slurm: at most this many tasks at once")
+    p.add_argument("--jobs-per-gpu", type=int, default=1,
+                   help="slurm: runs per array task, side by side on its GPU (--cpus each; --mem is the task's)")
     p.add_argument("--job-name", default="cleanpebble")
     p.add_argument("--sbatch", action="append", default=[], help="slurm: extra #SBATCH line, e.g. --partition=gpu")
     opts = p.parse_args(argv)
     unknown = sorted(set(opts.variants) - KNOWN)
+    if opts.jobs_per_gpu < 1:
+        p.error("--jobs-per-gpu must be >= 1")
     if unknown or any(b <= 0 for b in opts.budgets):
         p.error(f"unknown variants {unknown} (known: {sorted(KNOWN)})" if unknown else "budgets must be positive")
     cell_list = cells(opts.envs, opts.variants, opts.budgets, opts.seeds)

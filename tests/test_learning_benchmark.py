@@ -69,7 +69,7 @@ def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, c
     out = capsys.readouterr().out
     assert "2 runs, 1 already finished, 1 to run" in out and "--seed 2" in out and "--seed 1 " not in out
     assert learning.main([*argv, "--report", "--random-episodes", "1"]) == 0
-    text = (tmp_path / "out" / "learning.md").read_text()
+    text = (tmp_path / "out" / "summary.md").read_text()
     assert "Not finished, left out: pebble_uniform seed 2." in text and "| pebble_uniform | 1 |" in text
     assert (tmp_path / "out" / "walker_walk_curves.png").exists()
 

@@ -123,22 +123,30 @@ def squeue(env, job, fmt="%i %T"):
     return dict(line.split() for line in out.splitlines())
 
 
-def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs):
+@pytest.mark.parametrize("jobs_per_gpu", [1, 2])
+def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs,
+                                                                                   jobs_per_gpu):
+    """jobs_per_gpu 1: two tasks of one run; 2: one task running both side by side (as on a shared GPU)."""
     out = tmp_path / "runs"
     script = tmp_path / "sweep.sbatch"
+    cpus = max(1, os.cpu_count() // jobs_per_gpu)
     gen = subprocess.run([sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30",
-                          "--output-dir", str(out), "--cpus", str(os.cpu_count()), "--mem", "1G", "--time", "10:00", "--",
-                          *SMALL_FLAGS, "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
+                          "--output-dir", str(out), "--cpus", str(cpus), "--jobs-per-gpu", str(jobs_per_gpu),
+                          "--mem", "1G", "--time", "10:00", "--", *SMALL_FLAGS, "--checkpoint-every", "400"],
+                         cwd=ROOT, capture_output=True, text=True, check=True)
     script.write_text(gen.stdout)
     assert (out / "logs").is_dir()  # made by sweep.py: Slurm needs the --output folder before the task starts
+    assert f"#SBATCH --array=0-{2 // jobs_per_gpu - 1}" in gen.stdout
     job = subprocess.run(["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True,
                          check=True).stdout.strip()
-    first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
+    runs = [out / "walker_walk" / "pebble_uniform" / "feedback30" / f"seed{s}" for s in (7, 8)]
+    in_task0 = runs[:jobs_per_gpu]
     deadline = time.time() + 300
-    while not (first / "checkpoint.pt").exists():  # task 0 is running and has checkpointed: pre-empt it
+    while not all((r / "checkpoint.pt").exists() for r in in_task0):  # task 0's runs have checkpointed: pre-empt
         assert time.time() < deadline, "task 0 never checkpointed"
         time.sleep(0.5)
-    subprocess.run(["scancel", "--signal=USR1", f"{job}_0"], env=slurm, check=True)
+    # what Slurm does at --signal=B:USR1@T: the signal goes to the batch shell, which passes it to its runs
+    subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_0"], env=slurm, check=True)
     requeued = False
     while squeue(slurm, job):
         assert time.time() < deadline, f"the array did not finish: {squeue(slurm, job)}"
@@ -148,7 +156,7 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
             subprocess.run(["scontrol", "update", f"JobId={job}_0", "StartTime=now"], env=slurm, check=True)
         time.sleep(1)
     log0 = (out / "logs" / f"slurm_{job}_0.out").read_text()
-    assert requeued and "stopped by SIGUSR1" in log0 and "restart 1" in log0 and "resuming" in log0, log0[-3000:]
-    assert_same_run(first, small_runs[0])  # pre-empted through Slurm and resumed: nothing lost, nothing changed
-    second = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed8"
-    assert (second / "DONE").exists() and [int(r["step"]) for r in read_csv(second / "eval.csv")] == [1000, 2000, 3000]
+    assert requeued and log0.count("stopped by SIGUSR1") == jobs_per_gpu and "restart 1" in log0, log0[-3000:]
+    assert log0.count("resuming") == jobs_per_gpu, log0[-3000:]
+    assert_same_run(runs[0], small_runs[0])  # pre-empted through Slurm and resumed: nothing lost, nothing changed
+    assert (runs[1] / "DONE").exists() and [int(r["step"]) for r in read_csv(runs[1] / "eval.csv")] == [1000, 2000, 3000]
