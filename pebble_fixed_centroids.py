@@ -81,6 +81,29 @@ class Args:
     preset: Literal["paper", "small"] = "paper"
     """scale: paper (the dissertation's section 4.1 commands for walker_walk and quadruped_walk, BPref's defaults
     elsewhere) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions of 20: minutes on one CPU core)"""
+    output_dir: str = "runs"
+    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
+    tag: str = ""
+    """optional suffix of the variant directory, to keep runs with other flags apart"""
+    overwrite: bool = False
+    """replace an existing run directory"""
+    resume: Literal["auto", "never"] = "auto"
+    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
+    checkpoint_every: int = 20000
+    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
+    keep_checkpoints: bool = False
+    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (default: deleted once DONE is written)"""
+    progress_every: float = 300.0
+    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
+    cuda: bool = True
+    """use the GPU when one is available"""
+    torch_deterministic: bool = True
+    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
+    num_threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
+    # Algorithm specific arguments
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
     num_unsup_steps: Annotated[Optional[int], from_preset("num_unsup_steps")] = None
@@ -148,28 +171,6 @@ class Args:
     """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
     """reproduce BPref's behaviour-changing quirks (docs/algorithm.md); --no-bpref-quirks for the corrected behaviour"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
-    cuda: bool = True
-    """use the GPU when one is available"""
-    torch_deterministic: bool = True
-    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
-    num_threads: int = 0
-    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
-    output_dir: str = "runs"
-    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
-    tag: str = ""
-    """optional suffix of the variant directory, to keep runs with other flags apart"""
-    overwrite: bool = False
-    """replace an existing run directory"""
-    resume: Literal["auto", "never"] = "auto"
-    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
-    checkpoint_every: int = 20000
-    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
-    keep_checkpoints: bool = False
-    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (default: deleted once DONE is written)"""
-    progress_every: float = 300.0
-    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
     # ============================== VARIANT ARGS: begin ==============================
     ensemble: Literal["pebble", "diverse", "diverse-literal"] = "diverse"
     """reward ensemble: pebble (identical members), diverse (the dissertation's three architectures, corrected) or
