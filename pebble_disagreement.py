@@ -4,7 +4,7 @@
 
 Every feedback session after the first (always uniform) draws large_batch * reward_batch candidate pairs
 uniformly and asks the reward_batch of highest disagreement: the population standard deviation over
-members of P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg2)) (spec 5.4; ties broken by candidate
+members of P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg2)) (BPref reward_model.py:559-577; ties broken by candidate
 order). A reference for the dissertation's comparisons; it keeps BPref's ensemble (--ensemble pebble).
 """
 import collections
@@ -458,7 +458,8 @@ def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768)
 
 class RunningStd:
     """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
-    (mean + delta + B/n instead of mean + delta * B/n, spec 3.1) and the batch variance is unbiased."""
+    (mean + delta + B/n instead of mean + delta * B/n: BPref utils.py:211-247, TorchRunningMeanStd) and the batch
+    variance is unbiased."""
 
     def __init__(self, device: torch.device, bpref_quirks: bool):
         self.quirks = bpref_quirks

@@ -6,8 +6,8 @@
 BPref's diversity sampler, the natural rival of a diversity-seeking selector such as Diverse Minmax KMeans.
 Every feedback session after the first (always uniform) draws large_batch * reward_batch candidate pairs
 uniformly. Each pair's features are the flattened observations (state parts only, not the actions) of its two
-segments, 2 * segment * obs_dim numbers. Greedy k-center (spec 5.4) then picks reward_batch of them one at a
-time: each pick is the candidate whose smallest L2 distance to every pair labelled so far and to the picks of
+segments, 2 * segment * obs_dim numbers. Greedy k-center (BPref reward_model.py:34-82 and 424-456) then picks
+reward_batch of them one at a time: each pick is the candidate whose smallest L2 distance to every pair labelled so far and to the picks of
 this session is largest (first index on ties, no randomness). --prefilter disagreement | entropy first keeps
 the half of the candidates with the highest disagreement or mean member entropy (feed types 4 and 5), then
 k-center picks from those. It keeps BPref's ensemble (--ensemble pebble).
@@ -466,7 +466,8 @@ def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768)
 
 class RunningStd:
     """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
-    (mean + delta + B/n instead of mean + delta * B/n, spec 3.1) and the batch variance is unbiased."""
+    (mean + delta + B/n instead of mean + delta * B/n: BPref utils.py:211-247, TorchRunningMeanStd) and the batch
+    variance is unbiased."""
 
     def __init__(self, device: torch.device, bpref_quirks: bool):
         self.quirks = bpref_quirks

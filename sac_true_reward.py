@@ -392,7 +392,8 @@ def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768)
 
 class RunningStd:
     """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
-    (mean + delta + B/n instead of mean + delta * B/n, spec 3.1) and the batch variance is unbiased."""
+    (mean + delta + B/n instead of mean + delta * B/n: BPref utils.py:211-247, TorchRunningMeanStd) and the batch
+    variance is unbiased."""
 
     def __init__(self, device: torch.device, bpref_quirks: bool):
         self.quirks = bpref_quirks

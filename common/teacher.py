@@ -1,4 +1,5 @@
-"""The B-Pref simulated teacher (spec section 5.5): oracle, stochastic, myopic, mistake, skip, equal."""
+"""The B-Pref simulated teacher (BPref reward_model.py, RewardModel.get_label): oracle, stochastic, myopic,
+mistake, skip, equal; thresholds as train_PEBBLE.py:237-239 and 274-276 set them."""
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,8 @@ class Teacher:
     thres_equal: float = 0.0
 
     def set_thresholds(self, mean_segment_return: float, first_session: bool, bpref_quirks: bool) -> None:
-        """BPref multiplies by eps twice after the first session (spec 8.1); the quirk is kept by default."""
+        """BPref multiplies by eps twice after the first session (train_PEBBLE.py:274-276 with reward_model.py:152-156);
+        the quirk is kept by default."""
         twice = bpref_quirks and not first_session
         self.thres_skip = mean_segment_return * self.eps_skip * (self.eps_skip if twice else 1.0)
         self.thres_equal = mean_segment_return * self.eps_equal * (self.eps_equal if twice else 1.0)
