@@ -3,9 +3,9 @@
     python pebble_disagreement.py --env walker_walk --seed 1
 
 Every feedback session after the first (always uniform) draws large_batch * reward_batch candidate pairs
-uniformly and asks the reward_batch of highest disagreement: the population standard deviation over
-members of P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg2)) (BPref reward_model.py:559-577; ties broken by candidate
-order). A reference for the dissertation's comparisons; it keeps BPref's ensemble (--ensemble pebble).
+uniformly and asks the reward_batch of highest disagreement: the population standard deviation over members of
+P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg2)) (BPref reward_model.py:559-577; ties broken by
+candidate order). A reference for the dissertation's comparisons; it keeps BPref's ensemble (--ensemble pebble).
 """
 import collections
 import dataclasses

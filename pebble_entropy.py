@@ -4,9 +4,9 @@
 
 Every feedback session after the first (always uniform) draws large_batch * reward_batch candidate pairs
 uniformly and asks the reward_batch of highest entropy, scored as BPref does: the mean over members of the
-binary entropy of each member's preference probability (not the entropy of the mean prediction; BPref reward_model.py:579-599;
-ties broken by candidate order). A reference for the dissertation's comparisons; it keeps BPref's ensemble
-(--ensemble pebble).
+binary entropy of each member's preference probability (not the entropy of the mean prediction; BPref
+reward_model.py:579-599; ties broken by candidate order). A reference for the dissertation's comparisons; it
+keeps BPref's ensemble (--ensemble pebble).
 """
 import collections
 import dataclasses

@@ -7,10 +7,10 @@ BPref's diversity sampler, the natural rival of a diversity-seeking selector suc
 Every feedback session after the first (always uniform) draws large_batch * reward_batch candidate pairs
 uniformly. Each pair's features are the flattened observations (state parts only, not the actions) of its two
 segments, 2 * segment * obs_dim numbers. Greedy k-center (BPref reward_model.py:34-82 and 424-456) then picks
-reward_batch of them one at a time: each pick is the candidate whose smallest L2 distance to every pair labelled so far and to the picks of
-this session is largest (first index on ties, no randomness). --prefilter disagreement | entropy first keeps
-the half of the candidates with the highest disagreement or mean member entropy (feed types 4 and 5), then
-k-center picks from those. It keeps BPref's ensemble (--ensemble pebble).
+reward_batch of them one at a time: each pick is the candidate whose smallest L2 distance to every pair labelled
+so far and to the picks of this session is largest (first index on ties, no randomness). --prefilter
+disagreement | entropy first keeps the half of the candidates with the highest disagreement or mean member
+entropy (feed types 4 and 5), then k-center picks from those. It keeps BPref's ensemble (--ensemble pebble).
 """
 import collections
 import dataclasses
