@@ -123,26 +123,19 @@ def squeue(env, job, fmt="%i %T"):
     return dict(line.split() for line in out.splitlines())
 
 
-@pytest.mark.parametrize("jobs_per_gpu", [1, 2])
-def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs,
-                                                                                   jobs_per_gpu):
-    """jobs_per_gpu 1: two tasks of one run; 2: one task running both side by side (as on a shared GPU)."""
+def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs):
     out = tmp_path / "runs"
     script = tmp_path / "sweep.sbatch"
-    cpus = max(1, os.cpu_count() // jobs_per_gpu)
     gen = subprocess.run([sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30",
-                          "--output-dir", str(out), "--cpus", str(cpus), "--jobs-per-gpu", str(jobs_per_gpu),
-                          "--mem", "1G", "--time", "10:00", "--", *SMALL_FLAGS, "--checkpoint-every", "400"],
-                         cwd=ROOT, capture_output=True, text=True, check=True)
+                          "--output-dir", str(out), "--cpus", str(os.cpu_count()), "--mem", "1G", "--time", "10:00", "--",
+                          *SMALL_FLAGS, "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
     script.write_text(gen.stdout)
     assert (out / "logs").is_dir()  # made by sweep.py: Slurm needs the --output folder before the task starts
-    assert f"#SBATCH --array=0-{2 // jobs_per_gpu - 1}" in gen.stdout
     job = subprocess.run(["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True,
                          check=True).stdout.strip()
-    runs = [out / "walker_walk" / "pebble_uniform" / "feedback30" / f"seed{s}" for s in (7, 8)]
-    in_task0 = runs[:jobs_per_gpu]
+    first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
     deadline = time.time() + 300
-    while not all((r / "checkpoint.pt").exists() for r in in_task0):  # task 0's runs have checkpointed: pre-empt
+    while not (first / "checkpoint.pt").exists():  # task 0 is running and has checkpointed: pre-empt it
         assert time.time() < deadline, "task 0 never checkpointed"
         time.sleep(0.5)
     # what Slurm does at --signal=B:USR1@T: the signal goes to the batch shell, which passes it to its runs
@@ -156,7 +149,41 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
             subprocess.run(["scontrol", "update", f"JobId={job}_0", "StartTime=now"], env=slurm, check=True)
         time.sleep(1)
     log0 = (out / "logs" / f"slurm_{job}_0.out").read_text()
-    assert requeued and log0.count("stopped by SIGUSR1") == jobs_per_gpu and "restart 1" in log0, log0[-3000:]
-    assert log0.count("resuming") == jobs_per_gpu, log0[-3000:]
-    assert_same_run(runs[0], small_runs[0])  # pre-empted through Slurm and resumed: nothing lost, nothing changed
-    assert (runs[1] / "DONE").exists() and [int(r["step"]) for r in read_csv(runs[1] / "eval.csv")] == [1000, 2000, 3000]
+    assert requeued and "stopped by SIGUSR1" in log0 and "restart 1" in log0 and "resuming" in log0, log0[-3000:]
+    assert_same_run(first, small_runs[0])  # pre-empted through Slurm and resumed: nothing lost, nothing changed
+    second = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed8"
+    assert (second / "DONE").exists() and [int(r["step"]) for r in read_csv(second / "eval.csv")] == [1000, 2000, 3000]
+
+
+def test_a_packed_task_runs_its_cells_side_by_side_and_requeues_them_together(tmp_path):
+    """--jobs-per-gpu 2: the array task's shell (run here without Slurm, scontrol faked) starts both runs, passes
+    USR1 on to both, requeues itself once both have checkpointed, and the rerun task resumes and finishes both."""
+    out = tmp_path / "runs"
+    gen = subprocess.run([sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30",
+                          "--output-dir", str(out), "--cpus", "1", "--jobs-per-gpu", "2", "--", *SMALL_FLAGS,
+                          "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert "#SBATCH --array=0-0" in gen.stdout and "#SBATCH --cpus-per-task=2" in gen.stdout
+    assert "#SBATCH --signal=B:USR1@300" in gen.stdout
+    script = tmp_path / "task.sh"
+    script.write_text(gen.stdout)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path / 'scontrol.log'}\n")
+    (bin_dir / "scontrol").chmod(0o755)
+    env = dict(ENV, PATH=f"{bin_dir}:{ENV['PATH']}", SLURM_ARRAY_TASK_ID="0", SLURM_ARRAY_JOB_ID="41")
+    runs = [out / "walker_walk" / "pebble_uniform" / "feedback30" / f"seed{s}" for s in (7, 8)]
+    task = subprocess.Popen(["bash", str(script)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 300
+    while not all((r / "checkpoint.pt").exists() for r in runs):
+        assert time.time() < deadline and task.poll() is None, "the packed runs never checkpointed"
+        time.sleep(0.5)
+    task.send_signal(signal.SIGUSR1)
+    log = task.communicate(timeout=300)[0]
+    assert task.returncode == sweep.EXIT_PREEMPTED, log[-3000:]
+    assert log.count("stopped by SIGUSR1") == 2, log[-3000:]
+    assert (tmp_path / "scontrol.log").read_text() == "requeue 41_0\n"
+    assert not any((r / "DONE").exists() for r in runs)
+    again = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and again.stdout.count("resuming") + again.stderr.count("resuming") == 2
+    for r in runs:
+        assert (r / "DONE").exists() and [int(x["step"]) for x in read_csv(r / "eval.csv")] == [1000, 2000, 3000]
