@@ -53,9 +53,9 @@ SMALL = dict(hidden_dim=256, batch_size=256, num_train_steps=60_000, num_unsup_s
 def from_preset(name: str, other: str = ""):
     """tyro annotation of a flag whose default comes from the presets: --help shows each env's value, the other
     tasks' default (`other` where that is derived from other flags) and --preset small's value."""
+    default = other or str(YAML_DEFAULTS[name])
     values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
-    hint = ", ".join(values + [f"other tasks {other or YAML_DEFAULTS[name]}"]) if values else other
-    hint = hint or str(YAML_DEFAULTS[name])
+    hint = ", ".join(values + [f"other tasks {default}"]) if values else default
     if name in SMALL:
         hint += f"; --preset small: {SMALL[name]}"
     return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",

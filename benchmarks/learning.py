@@ -21,6 +21,7 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -35,32 +36,31 @@ from compare import iqm  # noqa: E402
 ONE_THREAD = dict(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
-class Arm:
+class Arm(NamedTuple):
     """One line of the figure: a sweep cell's variant plus extra flags (a tag keeps its run directory apart)."""
-
-    def __init__(self, variant: str, extra=()):
-        self.variant, self.extra = variant, list(extra)
-        self.name = sweep.script(sweep.Cell("", variant, 0, 0))[:-3] + ("_" + extra[extra.index("--tag") + 1]
-                                                                          if "--tag" in extra else "")
+    variant: str
+    extra: tuple = ()
 
 
-def budget_of(env: str, preset: str) -> int:
+def resolved(opts):
+    """The baseline's resolved flags at the benchmark's env and preset (budget, run length)."""
     import pebble_uniform
 
-    return pebble_uniform.resolve(pebble_uniform.Args(env=env, preset=preset)).max_feedback
+    return pebble_uniform.resolve(pebble_uniform.Args(env=opts.env, preset=opts.preset))
 
 
 def planned(opts) -> list:
-    """(cell, arm, command, run directory, log file) of every run."""
+    """(cell, name, command, run directory, log file) of every run; the name is the run's variant directory."""
     base = ["--preset", opts.preset, "--num-threads", "1", "--progress-every", "120", *opts.flags]
-    arms = [Arm(v) for v in opts.variants] + ([Arm("uniform", ["--precision", "bf16", "--tag", "bf16"])]
+    arms = [Arm(v) for v in opts.variants] + ([Arm("uniform", ("--precision", "bf16", "--tag", "bf16"))]
                                               if opts.bf16 else [])
-    out = []
+    budget, out = resolved(opts).max_feedback, []
     for arm in arms:
-        for cell in sweep.cells([opts.env], [arm.variant], [budget_of(opts.env, opts.preset)], opts.seeds):
-            extra = base + arm.extra
-            log = Path(opts.output_dir) / "logs" / f"{arm.name}_seed{cell.seed}.log"
-            out.append((cell, arm, sweep.command(cell, opts.output_dir, extra), sweep.run_dir(cell, opts.output_dir, extra), log))
+        for cell in sweep.cells([opts.env], [arm.variant], [budget], opts.seeds):
+            extra = base + list(arm.extra)
+            run_dir = sweep.run_dir(cell, opts.output_dir, extra)
+            log = Path(opts.output_dir) / "logs" / f"{run_dir.parts[-3]}_seed{cell.seed}.log"
+            out.append((cell, run_dir.parts[-3], sweep.command(cell, opts.output_dir, extra), run_dir, log))
     return sorted(out, key=lambda r: opts.seeds.index(r[0].seed))  # seed by seed: a cut-short benchmark stays balanced
 
 
@@ -99,8 +99,8 @@ def table(runs: list, steps: list, random_returns: list, wall: float, commands: 
     import numpy as np
 
     by_arm = {}
-    for cell, arm, _, run_dir, _ in runs:
-        by_arm.setdefault(arm.name, []).append((cell.seed, run_dir))
+    for cell, name, _, run_dir, _ in runs:
+        by_arm.setdefault(name, []).append((cell.seed, run_dir))
     head = "| script | " + " | ".join(f"return at {s // 1000}k: mean (IQM) | per seed" for s in steps)
     lines = [head + " | r_hat vs true reward, last session: Pearson / Spearman |",
              "|---" * (1 + 2 * len(steps) + 1) + "|"]
@@ -116,13 +116,14 @@ def table(runs: list, steps: list, random_returns: list, wall: float, commands: 
     lines += ["", f"Random policy (uniform actions, {len(random_returns)} episodes on the evaluation envs): "
               f"{np.mean(random_returns):.1f} +- {np.std(random_returns):.1f}.", "",
               "| run | seed | wall time (min) | steps/s |", "|---|---|---|---|"]
-    for cell, arm, _, run_dir, _ in runs:
+    total = 0.0
+    for cell, name, _, run_dir, _ in runs:
         done = json.loads((run_dir / DONE).read_text())
-        lines.append(f"| {arm.name} | {cell.seed} | {done['wall_time'] / 60:.1f} | "
+        total += done["wall_time"] / 60
+        lines.append(f"| {name} | {cell.seed} | {done['wall_time'] / 60:.1f} | "
                      f"{done['step'] / done['wall_time']:.0f} |")
     if missing:
         lines += ["", f"Not finished, left out: {', '.join(missing)}."]
-    total = sum(json.loads((r[3] / DONE).read_text())["wall_time"] for r in runs) / 60
     lines += ["", f"Runs: {total:.0f} min of one-thread run time in all" + (
         f"; this invocation took {wall / 60:.1f} min wall time" if wall is not None else "") + ".",
         "", "Command:", "", "    " + commands, ""]
@@ -180,9 +181,7 @@ def main(argv=None) -> int:
         print("no finished run to report", file=sys.stderr)
         return 1
     opts.out.mkdir(parents=True, exist_ok=True)
-    import pebble_uniform
-
-    args = pebble_uniform.resolve(pebble_uniform.Args(env=opts.env, preset=opts.preset))
+    args = resolved(opts)
     random_returns = random_policy_returns(opts.env, opts.seeds, opts.random_episodes)
     reference = opts.out / "random_policy.csv"
     with open(reference, "w", newline="") as f:
@@ -195,7 +194,7 @@ def main(argv=None) -> int:
                "--band", "ci95", "--last-k", "1", "--reference", str(reference)]
     subprocess.run(compare, cwd=ROOT, check=True)
     steps = [args.num_train_steps // 2, args.num_train_steps]
-    missing = [f"{r[1].name} seed {r[0].seed}" for r in todo]
+    missing = [f"{r[1]} seed {r[0].seed}" for r in todo]
     (opts.out / "summary.md").write_text(table(finished, steps, random_returns, wall, invocation, missing))
     print(f"wrote {opts.out / 'summary.md'} and the figures in {opts.out}")
     return 0

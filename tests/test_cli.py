@@ -68,10 +68,13 @@ def test_preset_small_holds_nine_sessions_of_20():
 
 def test_help_names_the_small_value_of_each_flag():
     text = " ".join(run_script("pebble_uniform.py", "--help").stdout.replace("│", " ").split())
-    for flag, value in (("--batch-size", "256"), ("--hidden-dim", "256"), ("--num-interact", "6000")):
+    expected = {"--batch-size": "1024; --preset small: 256", "--hidden-dim": "1024; --preset small: 256",
+                "--num-interact": "walker_walk 20000, quadruped_walk 30000, other tasks 5000; --preset small: 6000",
+                "--replay-buffer-capacity": "num_train_steps"}
+    for flag, value in expected.items():
         start = text.index(f"{flag} INT")
-        default = text[start:text.index(")", text.index("(default:", start))]
-        assert default.endswith(f"; --preset small: {value}"), default
+        default = text[text.index("(default:", start):text.index(")", text.index("(default:", start))]
+        assert default == f"(default: {value}", default
 
 
 def test_other_envs_take_bpref_yaml_defaults():

@@ -18,7 +18,7 @@ def test_the_default_plan_is_four_scripts_and_bf16_uniform_on_three_seeds_seed_b
     runs = learning.planned(parse())
     assert len(runs) == 15
     assert [r[0].seed for r in runs] == [1] * 5 + [2] * 5 + [3] * 5
-    names = [r[1].name for r in runs[:5]]
+    names = [r[1] for r in runs[:5]]
     assert names == ["sac_true_reward", "pebble_uniform", "pebble_disagreement", "pebble_minmax_kmeans",
                      "pebble_uniform_bf16"]
     for cell, arm, command, run_dir, _ in runs:
@@ -47,8 +47,8 @@ def test_the_table_reads_mid_and_end_returns_and_the_last_session(tmp_path):
     runs = learning.planned(opts)
     values = {("sac_true_reward", 1): [100, 200, 300, 400, 500, 600], ("sac_true_reward", 2): [0, 0, 100, 0, 0, 200],
               ("pebble_uniform", 1): [10, 20, 30, 40, 50, 60], ("pebble_uniform", 2): [1, 2, 3, 4, 5, 6]}
-    for cell, arm, _, run_dir, _ in runs:
-        fake_run(run_dir, values[arm.name, cell.seed], None if arm.name.startswith("sac") else 0.4 + cell.seed / 10,
+    for cell, name, _, run_dir, _ in runs:
+        fake_run(run_dir, values[name, cell.seed], None if name.startswith("sac") else 0.4 + cell.seed / 10,
                  wall=1200.0)
     text = learning.table(runs, [30000, 60000], [30.0, 34.0], 100.0, "python benchmarks/learning.py")
     first_table = text.split("\n\n")[0].splitlines()
