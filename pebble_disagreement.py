@@ -7,6 +7,7 @@ uniformly and asks the reward_batch of highest disagreement: the population stan
 P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg2)) (BPref reward_model.py:559-577; ties broken by
 candidate order). A reference for the dissertation's comparisons; it keeps BPref's ensemble (--ensemble pebble).
 """
+
 import collections
 import dataclasses
 import json
@@ -38,18 +39,51 @@ from common.teacher import EQUAL, Teacher
 # max_feedback parameter was changed", so reward_batch stays 100 whatever the budget (500 labels: 5 sessions).
 # Other envs use BPref's yaml defaults.
 PRESETS = {
-    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_interact=20_000,
-                        max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
-    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=30_000,
-                           max_feedback=1000, reward_batch=100, reward_update=50, num_unsup_steps=9000),
+    "walker_walk": dict(
+        actor_lr=5e-4,
+        critic_lr=5e-4,
+        num_train_steps=500_000,
+        num_interact=20_000,
+        max_feedback=1000,
+        reward_batch=100,
+        reward_update=50,
+        num_unsup_steps=9000,
+    ),
+    "quadruped_walk": dict(
+        actor_lr=1e-4,
+        critic_lr=1e-4,
+        num_train_steps=1_000_000,
+        num_interact=30_000,
+        max_feedback=1000,
+        reward_batch=100,
+        reward_update=50,
+        num_unsup_steps=9000,
+    ),
 }
-YAML_DEFAULTS = dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_interact=5000,
-                     max_feedback=1400, reward_update=200, num_unsup_steps=5000, hidden_dim=1024, batch_size=1024)
+YAML_DEFAULTS = dict(
+    actor_lr=1e-4,
+    critic_lr=1e-4,
+    num_train_steps=1_000_000,
+    num_interact=5000,
+    max_feedback=1400,
+    reward_update=200,
+    num_unsup_steps=5000,
+    hidden_dim=1024,
+    batch_size=1024,
+)
 # --preset small: PEBBLE at a scale one CPU core runs in minutes (docs/learning.md). It sets only what differs from
 # the paper scale; the seed steps (1000), the evaluation (every 10k steps, 10 episodes) and the env's learning rates
 # stay as they are, the replay capacity follows num_train_steps (60k), and any flag given on the command line wins.
-SMALL = dict(hidden_dim=256, batch_size=256, num_train_steps=60_000, num_unsup_steps=9000, num_interact=6000,
-             max_feedback=180, reward_batch=20, reward_update=50)
+SMALL = dict(
+    hidden_dim=256,
+    batch_size=256,
+    num_train_steps=60_000,
+    num_unsup_steps=9000,
+    num_interact=6000,
+    max_feedback=180,
+    reward_batch=20,
+    reward_update=50,
+)
 
 
 def from_preset(name: str, other: str = ""):
@@ -60,8 +94,10 @@ def from_preset(name: str, other: str = ""):
     hint = ", ".join(values + [f"other tasks {default}"]) if values else default
     if name in SMALL:
         hint += f"; --preset small: {SMALL[name]}"
-    return tyro.conf.arg(metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
-                         help_behavior_hint=f"(default: {hint})")
+    return tyro.conf.arg(
+        metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
+        help_behavior_hint=f"(default: {hint})",
+    )
 
 
 @dataclass
@@ -71,8 +107,9 @@ class Args:
     seed: int = 1
     """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
     preset: Literal["paper", "small"] = "paper"
-    """scale: paper (the dissertation's section 4.1 commands for walker_walk and quadruped_walk, BPref's defaults
-    elsewhere) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions of 20: minutes on one CPU core)"""
+    """scale: paper (the dissertation's section 4.1 commands on walker_walk and quadruped_walk,
+    BPref's defaults on other envs) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions
+    of 20: minutes on one CPU core)"""
     output_dir: str = "runs"
     """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
     tag: str = ""
@@ -84,7 +121,7 @@ class Args:
     checkpoint_every: int = 20000
     """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
     keep_checkpoints: bool = False
-    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (default: deleted once DONE is written)"""
+    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (otherwise they go once DONE is written)"""
     progress_every: float = 300.0
     """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
     cuda: bool = True
@@ -107,8 +144,8 @@ class Args:
     max_feedback: Annotated[Optional[int], from_preset("max_feedback")] = None
     """query budget: total number of queries asked, skipped ones included"""
     reward_batch: Annotated[Optional[int], from_preset("reward_batch", "max_feedback // 10")] = None
-    """queries per feedback session; BPref's scripts scale it with the budget (max_feedback // 10, ten sessions):
-    --reward-batch 50 for 500 labels"""
+    """queries per feedback session; BPref's scripts scale it with the budget (max_feedback //
+    10, ten sessions): --reward-batch 50 for 500 labels"""
     reward_update: Annotated[Optional[int], from_preset("reward_update")] = None
     """maximum reward-training epochs per session, early stop at 97% training accuracy"""
     reward_lr: float = 3e-4
@@ -165,8 +202,9 @@ class Args:
     """reproduce BPref's behaviour-changing quirks (docs/algorithm.md); --no-bpref-quirks for the corrected behaviour"""
     # ============================== VARIANT ARGS: begin ==============================
     ensemble: Literal["pebble", "diverse", "diverse-literal"] = "pebble"
-    """reward ensemble: pebble (identical members), diverse (the dissertation's three architectures, corrected) or
-    diverse-literal (its figure 17 as written: nets 2 and 3 linear, dropout also on when predicting)"""
+    """reward ensemble: pebble (identical members), diverse (the dissertation's three
+    architectures, corrected) or diverse-literal (its figure 17 as written: nets 2 and 3
+    linear, dropout also on when predicting)"""
     # ============================== VARIANT ARGS: end ================================
 
 
@@ -188,7 +226,8 @@ def resolve(args: Args) -> Args:
 def session_schedule(args: Args) -> list:
     """(step, queries) of every feedback session the run will hold: the first at num_seed_steps + num_unsup_steps
     (never clipped), then every num_interact steps while the budget lasts, the last one clipped to what is left."""
-    step, total = args.num_seed_steps + args.num_unsup_steps, args.reward_batch
+    step = args.num_seed_steps + args.num_unsup_steps
+    total = args.reward_batch
     sessions = [(step, args.reward_batch)]
     while total < args.max_feedback and step + args.num_interact < args.num_train_steps:
         step += args.num_interact
@@ -199,10 +238,24 @@ def session_schedule(args: Args) -> list:
 
 def validate(args: Args, episode_length: int) -> None:
     """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
-    for name in ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch",
-                 "ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency",
-                 "num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency",
-                 "checkpoint_every"):
+    for name in (
+        "num_train_steps",
+        "num_interact",
+        "max_feedback",
+        "reward_update",
+        "segment",
+        "large_batch",
+        "ensemble_size",
+        "batch_size",
+        "hidden_dim",
+        "hidden_depth",
+        "top_k",
+        "eval_frequency",
+        "num_eval_episodes",
+        "replay_buffer_capacity",
+        "critic_target_update_frequency",
+        "checkpoint_every",
+    ):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
@@ -212,10 +265,14 @@ def validate(args: Args, episode_length: int) -> None:
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.reward_batch <= 0:
-        raise ValueError(f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)")
+        raise ValueError(
+            f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)"
+        )
     if args.reward_batch > args.max_feedback:
-        raise ValueError(f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback} (the first "
-                         f"session asks reward_batch queries: give a smaller --reward-batch)")
+        raise ValueError(
+            f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback} (the first "
+            f"session asks reward_batch queries: give a smaller --reward-batch)"
+        )
     if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
         raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
     if not 0 < args.teacher_gamma <= 1:
@@ -225,17 +282,25 @@ def validate(args: Args, episode_length: int) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     first = args.num_seed_steps + args.num_unsup_steps
     if first >= args.num_train_steps:
-        raise ValueError(f"the first feedback session (step num_seed_steps + num_unsup_steps = {first}) must come "
-                         f"before --num-train-steps {args.num_train_steps}")
+        raise ValueError(
+            f"the first feedback session (step num_seed_steps + num_unsup_steps = {first}) must come "
+            f"before --num-train-steps {args.num_train_steps}"
+        )
     if first < episode_length:
-        raise ValueError(f"num_seed_steps + num_unsup_steps = {first} leaves no complete episode "
-                         f"({episode_length} steps) to draw the first queries from")
+        raise ValueError(
+            f"num_seed_steps + num_unsup_steps = {first} leaves no complete episode "
+            f"({episode_length} steps) to draw the first queries from"
+        )
     if args.replay_buffer_capacity < episode_length:
-        raise ValueError(f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
-                         f"({episode_length} steps)")
+        raise ValueError(
+            f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
+            f"({episode_length} steps)"
+        )
     longest = episode_length - 1 if args.bpref_quirks else episode_length
     if args.segment > longest:
-        raise ValueError(f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)")
+        raise ValueError(
+            f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)"
+        )
     if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
         raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
     validate_selection(args)  # the variant's own flags (its query-selection region)
@@ -314,7 +379,8 @@ def adam(params, lr: float) -> torch.optim.Adam:
 # ----------------------------------------------------------------------------------------------
 class SAC:
     def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
-        self.args, self.device = args, device
+        self.args = args
+        self.device = device
         self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
         self.actor = Actor(*self.dims).to(device)
         self.reset_critic()
@@ -332,16 +398,21 @@ class SAC:
         self.critic_target.requires_grad_(False)
         self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
 
+    PARTS = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt")
+
     def state_dict(self) -> dict:
-        parts = dict(actor=self.actor, critic=self.critic, critic_target=self.critic_target, actor_opt=self.actor_opt,
-                     critic_opt=self.critic_opt, alpha_opt=self.alpha_opt)
-        return dict({k: v.state_dict() for k, v in parts.items()}, log_alpha=self.log_alpha.detach().clone())
+        return dict({k: getattr(self, k).state_dict() for k in self.PARTS}, log_alpha=self.log_alpha.detach().clone())
 
     def load_state_dict(self, state: dict) -> None:
-        for k in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
+        for k in self.PARTS:
             getattr(self, k).load_state_dict(state[k])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
+
+    def networks(self) -> dict:
+        """What model_final.pt keeps of the agent: the networks and the temperature, no optimiser."""
+        nets = dict(actor=self.actor, critic=self.critic, critic_target=self.critic_target)
+        return dict({k: v.state_dict() for k, v in nets.items()}, log_alpha=self.log_alpha.detach().cpu())
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
@@ -386,17 +457,27 @@ class SAC:
 
         if update_target:
             with torch.no_grad():
-                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
-                                     self.args.critic_tau)
-        return dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
-                    alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
+                torch._foreach_lerp_(
+                    list(self.critic_target.parameters()), list(self.critic.parameters()), self.args.critic_tau
+                )
+        return dict(
+            critic_loss=critic_loss.detach(),
+            actor_loss=actor_loss.detach(),
+            alpha_loss=alpha_loss.detach(),
+            alpha_value=alpha,
+            actor_entropy=-logp.detach().mean(),
+            batch_reward=reward.mean(),
+        )
 
 
 class ReplayBuffer:
     """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring)."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.capacity, self.device, self.idx, self.size = capacity, device, 0, 0
+        self.capacity = capacity
+        self.device = device
+        self.idx = 0  # where the next transition goes
+        self.size = 0
         self.obs = torch.zeros((capacity, obs_dim), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.act = torch.zeros((capacity, act_dim), device=device)
@@ -423,9 +504,16 @@ class ReplayBuffer:
         n = self.size
         following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
         differs = (self.next_obs[:n] != following).any(1)
-        return dict(idx=self.idx, size=n, obs=self.obs[:n].cpu(), act=self.act[:n].cpu(),
-                    reward=self.reward[:n].cpu(), not_done=self.not_done[:n].cpu(),
-                    next_at=differs.nonzero()[:, 0].cpu(), next_obs=self.next_obs[:n][differs].cpu())
+        return dict(
+            idx=self.idx,
+            size=n,
+            obs=self.obs[:n].cpu(),
+            act=self.act[:n].cpu(),
+            reward=self.reward[:n].cpu(),
+            not_done=self.not_done[:n].cpu(),
+            next_at=differs.nonzero()[:, 0].cpu(),
+            next_obs=self.next_obs[:n][differs].cpu(),
+        )
 
     def load_state_dict(self, state: dict) -> None:
         n = self.size = state["size"]
@@ -436,7 +524,7 @@ class ReplayBuffer:
         self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
-    def relabel(self, reward_model: "RewardEnsemble", chunk: int = 4096) -> None:
+    def relabel(self, reward_model: nn.Module, chunk: int = 4096) -> None:
         """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
         for s in range(0, self.size, chunk):
             e = min(s + chunk, self.size)
@@ -450,7 +538,7 @@ def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768)
     """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
     best = None
     for s in range(0, len(ref), chunk):
-        d = torch.cdist(x, ref[s:s + chunk])
+        d = torch.cdist(x, ref[s : s + chunk])
         d = d if best is None else torch.cat([best, d], dim=1)
         best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
     return best[:, k]
@@ -479,18 +567,32 @@ class RunningStd:
     def std(self) -> torch.Tensor:
         return self.var.sqrt()
 
+    def state_dict(self) -> dict:
+        return dict(mean=self.mean, var=self.var, count=self.count)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean = state["mean"].to(self.mean.device)
+        self.var = state["var"].to(self.var.device)
+        self.count = state["count"]
+
 
 def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
     """One SAC update on the intrinsic reward r = d_k(s) / running std, d_k over every stored state."""
     obs, act, reward, next_obs, not_done = buffer.sample(args.batch_size, rng)
     with torch.no_grad():
-        dist = knn_distance(obs, buffer.obs[:buffer.size], args.top_k).unsqueeze(-1)
+        dist = knn_distance(obs, buffer.obs[: buffer.size], args.top_k).unsqueeze(-1)
         stats.update(dist)
         intrinsic = dist / stats.std
     metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)
-    metrics.update(batch_reward=reward.mean(), critic_entropy=dist.mean(), critic_entropy_max=dist.max(),
-                   critic_entropy_min=dist.min(), critic_norm_entropy=intrinsic.mean(),
-                   critic_norm_entropy_max=intrinsic.max(), critic_norm_entropy_min=intrinsic.min())
+    metrics.update(
+        batch_reward=reward.mean(),
+        critic_entropy=dist.mean(),
+        critic_entropy_max=dist.max(),
+        critic_entropy_min=dist.min(),
+        critic_norm_entropy=intrinsic.mean(),
+        critic_norm_entropy_max=intrinsic.max(),
+        critic_norm_entropy_min=intrinsic.min(),
+    )
     return metrics
 
 
@@ -501,8 +603,11 @@ REWARD_HIDDEN, REWARD_DEPTH = 256, 3
 # Member architectures, cycled over the ensemble. The dissertation's listing (fig. 17) leaves its second and third
 # nets without a nonlinearity, which makes them linear models: "diverse" puts the activation between their layers
 # (the corrected reading), "diverse-literal" builds the listing as written.
-ENSEMBLES = {"pebble": ("leaky_relu",), "diverse": ("weight_norm_prelu", "dropout", "deep"),
-             "diverse-literal": ("weight_norm_prelu", "dropout_linear", "deep_linear")}
+ENSEMBLES = {
+    "pebble": ("leaky_relu",),
+    "diverse": ("weight_norm_prelu", "dropout", "deep"),
+    "diverse-literal": ("weight_norm_prelu", "dropout_linear", "deep_linear"),
+}
 
 
 def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
@@ -525,8 +630,9 @@ class RewardEnsemble(nn.Module):
     def __init__(self, in_dim: int, args: Args, device: torch.device):
         super().__init__()
         archs = ENSEMBLES[args.ensemble]
-        self.members = nn.ModuleList(reward_member(in_dim, archs[i % len(archs)], args.activation)
-                                     for i in range(args.ensemble_size)).to(device)
+        self.members = nn.ModuleList(
+            reward_member(in_dim, archs[i % len(archs)], args.activation) for i in range(args.ensemble_size)
+        ).to(device)
         self.device = device
         # BPref's reward model never leaves train mode: the listing's dropout net was stochastic when it predicted
         self.dropout_when_predicting = args.ensemble == "diverse-literal"
@@ -550,7 +656,7 @@ class RewardEnsemble(nn.Module):
         (s, a) rows (faster on CPU than one pass over all rows: docs/speed.md)."""
         self.train(self.dropout_when_predicting)
         step = max(1, chunk_rows // max(1, sa.shape[1]))
-        chunks = [torch.as_tensor(sa[i:i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
+        chunks = [torch.as_tensor(sa[i : i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
         return torch.cat([self.member_rewards(x).sum(-1) for x in chunks], 1).cpu().numpy()
 
 
@@ -598,7 +704,7 @@ def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batc
         model.opt.zero_grad(set_to_none=True)
         loss = 0.0
         for e, member in enumerate(model.members):
-            idx = perms[e][s:s + batch]
+            idx = perms[e][s : s + batch]
             x = torch.cat([prefs.seg1[idx], prefs.seg2[idx]])
             with model.autocast:
                 r = fp32_head(member, x, head=2).sum(dim=(1, 2))
@@ -642,8 +748,12 @@ def reward_correlation(model: RewardEnsemble, pool: "QueryPool", chunk: int = 10
     episodes = pool.episodes()
     x = pool.inputs[episodes].reshape(-1, pool.inputs.shape[-1])
     true = pool.rewards[episodes].reshape(-1).astype(np.float64)
-    pred = np.concatenate([model.predict(torch.as_tensor(x[s:s + chunk], device=model.device)).cpu().numpy()
-                           for s in range(0, len(x), chunk)]).astype(np.float64)
+    pred = np.concatenate(
+        [
+            model.predict(torch.as_tensor(x[s : s + chunk], device=model.device)).cpu().numpy()
+            for s in range(0, len(x), chunk)
+        ]
+    ).astype(np.float64)
     return pearson(pred, true), pearson(average_ranks(pred), average_ranks(true))
 
 
@@ -654,11 +764,14 @@ class QueryPool:
         self.slots = max_episodes + 1  # one more slot for the episode in progress
         self.inputs = np.zeros((self.slots, episode_length, obs_dim + act_dim), dtype=np.float32)
         self.rewards = np.zeros((self.slots, episode_length), dtype=np.float32)
-        self.obs_dim, self.slot, self.t, self.complete = obs_dim, 0, 0, 0
+        self.obs_dim = obs_dim
+        self.slot = 0  # the episode in progress
+        self.t = 0  # its next step
+        self.complete = 0  # complete episodes stored
 
     def add(self, obs, act, reward: float, done: bool) -> None:
-        self.inputs[self.slot, self.t, :self.obs_dim] = obs
-        self.inputs[self.slot, self.t, self.obs_dim:] = act
+        self.inputs[self.slot, self.t, : self.obs_dim] = obs
+        self.inputs[self.slot, self.t, self.obs_dim :] = act
         self.rewards[self.slot, self.t] = reward
         self.t += 1
         if done:
@@ -698,8 +811,12 @@ def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
     ep2, ep1 = (episodes[rng.integers(0, len(episodes), size=n)] for _ in range(2))
     high = horizon - args.segment + (0 if args.bpref_quirks else 1)
     t2, t1 = (rng.integers(0, high, size=n)[:, None] + np.arange(args.segment) for _ in range(2))
-    return Queries(pool.inputs[ep1[:, None], t1], pool.inputs[ep2[:, None], t2],
-                   pool.rewards[ep1[:, None], t1], pool.rewards[ep2[:, None], t2])
+    return Queries(
+        pool.inputs[ep1[:, None], t1],
+        pool.inputs[ep2[:, None], t2],
+        pool.rewards[ep1[:, None], t1],
+        pool.rewards[ep2[:, None], t2],
+    )
 
 
 # ==================================== VARIANT: QUERY SELECTION: begin ====================================
@@ -713,32 +830,162 @@ def disagreement(model: RewardEnsemble, q: Queries) -> np.ndarray:
     return (0.5 * (1.0 + np.tanh(0.5 * diff))).std(0)
 
 
-def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuffer, n: int, args: Args,
-                   rng) -> Queries:
+def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuffer, n: int, args: Args, rng) -> Queries:
     """The n most disputed of large_batch * n uniform candidates."""
     candidates = sample_uniform(pool, n * args.large_batch, args, rng)
     chosen = np.argsort(-disagreement(model, candidates), kind="stable")[:n]
     return Queries(*(part[chosen] for part in candidates))
+
+
 # ==================================== VARIANT: QUERY SELECTION: end ======================================
 
 
 # ----------------------------------------------------------------------------------------------
-# Main loop
+# Main loop: PEBBLE's timeline
 # ----------------------------------------------------------------------------------------------
-TRAIN_COLUMNS = ("step", "episode", "episode_reward", "true_episode_reward", "total_feedback", "labeled_feedback",
-                 "actor_loss", "actor_entropy", "actor_target_entropy", "alpha_loss", "alpha_value", "batch_reward",
-                 "critic_loss", "critic_entropy", "critic_entropy_max", "critic_entropy_min", "critic_norm_entropy",
-                 "critic_norm_entropy_max", "critic_norm_entropy_min", "duration", "sps")
-EVAL_COLUMNS = ("step", "episode", "episode_reward", "episode_reward_std", "true_episode_reward", "total_feedback",
-                "labeled_feedback", "wall_time")
-SESSION_COLUMNS = ("step", "session", "queries", "labeled", "total_feedback", "labeled_feedback", "reward_accuracy",
-                   "reward_epochs", "reward_pearson", "reward_spearman", "thres_skip", "thres_equal", "select_time",
-                   "train_time", "relabel_time")
+TRAIN_COLUMNS = (
+    "step",
+    "episode",
+    "episode_reward",
+    "true_episode_reward",
+    "total_feedback",
+    "labeled_feedback",
+    "actor_loss",
+    "actor_entropy",
+    "actor_target_entropy",
+    "alpha_loss",
+    "alpha_value",
+    "batch_reward",
+    "critic_loss",
+    "critic_entropy",
+    "critic_entropy_max",
+    "critic_entropy_min",
+    "critic_norm_entropy",
+    "critic_norm_entropy_max",
+    "critic_norm_entropy_min",
+    "duration",
+    "sps",
+)
+EVAL_COLUMNS = (
+    "step",
+    "episode",
+    "episode_reward",
+    "episode_reward_std",
+    "true_episode_reward",
+    "total_feedback",
+    "labeled_feedback",
+    "wall_time",
+)
+SESSION_COLUMNS = (
+    "step",
+    "session",
+    "queries",
+    "labeled",
+    "total_feedback",
+    "labeled_feedback",
+    "reward_accuracy",
+    "reward_epochs",
+    "reward_pearson",
+    "reward_spearman",
+    "thres_skip",
+    "thres_equal",
+    "select_time",
+    "train_time",
+    "relabel_time",
+)
+LOG_TABLES = dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS)
 
 
-def fail(message: str) -> None:
-    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
+@dataclass
+class Progress:
+    """The loop's counters and the episode in progress; saved in every checkpoint."""
+
+    step: int = 0
+    episode: int = 0
+    episode_step: int = 0
+    done: bool = True
+    obs: Optional[np.ndarray] = None  # the observation the next action is chosen from
+    episode_reward: float = 0.0  # sum of r_hat over the episode, as predicted when each step was taken
+    true_episode_reward: float = 0.0
+    recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
+    total_feedback: int = 0
+    labeled_feedback: int = 0
+    interact_count: int = 0  # environment steps since the last feedback session
+    sessions: int = 0
+    last_eval: float = float("nan")
+    last_eval_step: int = -1
+    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
+
+    def state_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self).update(state)
+
+
+class UpdateMetrics:
+    """The SAC update metrics of the episode in progress, kept as device tensors and read once per episode."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.values = collections.defaultdict(list)
+
+    def add(self, out: Optional[dict]) -> None:
+        for k, v in (out or {}).items():
+            self.values[k].append(v)
+
+    def means(self) -> dict:
+        """The episode's mean of each metric (one host sync); the next episode starts empty."""
+        row = {k: torch.stack(v).float().mean().item() for k, v in self.values.items()}
+        self.values.clear()
+        return row
+
+    def state_dict(self) -> dict:
+        return {k: torch.stack(v).cpu() for k, v in self.values.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.values.clear()
+        self.values.update({k: list(v.to(self.device)) for k, v in state.items()})
+
+
+def feedback_session(
+    progress: Progress,
+    pool: QueryPool,
+    reward_model: RewardEnsemble,
+    prefs: PreferenceBuffer,
+    teacher: Teacher,
+    args: Args,
+    rng,
+) -> dict:
+    """Selects a session's queries (the first session uniformly, BPref), has the teacher label them and trains the
+    reward ensemble on every label so far. Returns the session's row of sessions.csv; the loop relabels the buffer."""
+    first = progress.sessions == 0
+    n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - progress.total_feedback)
+    mean_segment_return = np.mean(progress.recent_true_returns) * args.segment / pool.inputs.shape[1]
+    teacher.set_thresholds(mean_segment_return, first, args.bpref_quirks)
+    t0 = time.time()
+    queries = sample_uniform(pool, n, args, rng) if first else select_queries(pool, reward_model, prefs, n, args, rng)
+    t1 = time.time()
+    kept, labels = teacher.label(queries.r1, queries.r2, rng)
+    prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
+    progress.total_feedback += n
+    progress.labeled_feedback += len(labels)
+    progress.sessions += 1
+    accuracy, epochs = train_reward(reward_model, prefs, args, rng)
+    return dict(
+        step=progress.step,
+        session=progress.sessions,
+        queries=n,
+        labeled=len(labels),
+        total_feedback=progress.total_feedback,
+        labeled_feedback=progress.labeled_feedback,
+        reward_accuracy=accuracy,
+        reward_epochs=epochs,
+        thres_skip=teacher.thres_skip,
+        thres_equal=teacher.thres_equal,
+        select_time=t1 - t0,
+        train_time=time.time() - t1,
+    )
 
 
 def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
@@ -753,246 +1000,286 @@ def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
     return float(np.mean(returns)), float(np.std(returns))
 
 
-@dataclass
-class Progress:
-    """The loop's counters; saved in every checkpoint."""
-    step: int = 0
-    episode: int = 0
-    episode_step: int = 0
-    done: bool = True
-    episode_reward: float = 0.0  # sum of r_hat over the episode, as predicted when each step was taken
-    true_episode_reward: float = 0.0
-    total_feedback: int = 0
-    labeled_feedback: int = 0
-    interact_count: int = 0
-    sessions: int = 0
-    last_eval: float = float("nan")
-    last_eval_step: int = -1
-    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
-
-
 def main(args: Args) -> dict:
     args = resolve(args)
+    env, run_dir, plan = plan_run(args, args.max_feedback)  # every flag is checked before anything runs
+    if plan == "finished":
+        return finished_run(run_dir)
+    rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    saved = open_run_dir(args, run_dir, plan, configuration(args, env, run_dir, device))  # a checkpoint or None
+
+    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    agent = SAC(env.obs_dim, env.act_dim, args, device)
+    buffer = ReplayBuffer(args.replay_buffer_capacity, env.obs_dim, env.act_dim, device)
+    entropy_stats = RunningStd(device, args.bpref_quirks)  # normalises the k-NN state-entropy reward
+    reward_model = RewardEnsemble(env.obs_dim + env.act_dim, args, device)
+    prefs = PreferenceBuffer(args.max_feedback, args.segment, env.obs_dim + env.act_dim, device)
+    pool = QueryPool(100, env.episode_length, env.obs_dim, env.act_dim)  # the episodes queries are drawn from
+    teacher = Teacher(
+        args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal
+    )
+    progress = Progress()  # the loop's counters and the episode in progress
+    metrics = UpdateMetrics(device)  # SAC's losses and entropies of the episode in progress
+    # what a checkpoint saves and a resume restores: each part has state_dict and load_state_dict
+    parts = dict(progress=progress, metrics=metrics, agent=agent, buffer=buffer, entropy_stats=entropy_stats)
+    parts.update(reward_model=reward_model, reward_opt=reward_model.opt, prefs=prefs, pool=pool, teacher=teacher)
+    parts.update(env=env, eval_env=eval_env)
+    if saved is not None:
+        checkpoint.restore(parts, rngs, saved)  # a resumed run continues bit for bit
+    logger, console = open_logs(args, run_dir, progress, saved, LOG_TABLES, args.max_feedback)
+    stop = checkpoint.catch_stop_signals()  # SIGTERM, SIGINT, SIGUSR1: checkpoint at the next step, then exit
+    episode_start = time.time()
+    unsup_end = args.num_seed_steps + args.num_unsup_steps  # the first feedback session
+
+    while progress.step < args.num_train_steps:
+        if progress.done:
+            progress.obs, progress.done = env.reset(), False
+            progress.episode, progress.episode_step = progress.episode + 1, 0
+            progress.episode_reward = progress.true_episode_reward = 0.0
+            episode_start = time.time()
+
+        if progress.step < args.num_seed_steps:
+            action = rngs["actions"].uniform(-1.0, 1.0, size=env.act_dim).astype(np.float32)
+        else:
+            action = agent.act(progress.obs, deterministic=False)
+
+        update_target = progress.step % args.critic_target_update_frequency == 0
+        if args.num_seed_steps < progress.step < unsup_end:
+            # unsupervised pre-training: SAC on the k-NN state-entropy reward
+            metrics.add(pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"], update_target))
+        elif progress.step >= unsup_end:
+            if progress.step == unsup_end or (
+                progress.interact_count == args.num_interact and progress.total_feedback < args.max_feedback
+            ):
+                # learn the reward from a feedback session: the first one right after pre-training, then one
+                # every num_interact steps until the budget is spent
+                session = feedback_session(progress, pool, reward_model, prefs, teacher, args, rngs["queries"])
+                # relabel the replay buffer with the new reward
+                t = time.time()
+                buffer.relabel(reward_model)
+                session["relabel_time"] = time.time() - t
+                session["reward_pearson"], session["reward_spearman"] = reward_correlation(reward_model, pool)
+                log_session(logger, console, session, args.max_feedback)
+                progress.interact_count = 0
+            if progress.step == unsup_end:
+                # reset Q due to unsupervised exploration, then reset_update updates on the learned reward
+                agent.reset_critic()
+                for i in range(args.reset_update):
+                    batch = buffer.sample(args.batch_size, rngs["replay"])
+                    out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
+                metrics.add(out)
+            else:
+                # update the agent: SAC on the learned reward r_hat
+                metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), update_target))
+
+        next_obs, reward, progress.done = env.step(action)
+        sa = torch.as_tensor(np.concatenate([progress.obs, action]), device=device)
+        reward_hat = reward_model.predict(sa.unsqueeze(0)).item()
+        progress.episode_reward += reward_hat
+        progress.true_episode_reward += reward
+        pool.add(progress.obs, action, reward, progress.done)
+        buffer.add(progress.obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
+        progress.obs = next_obs
+        progress.step += 1
+        progress.episode_step += 1
+        progress.interact_count += 1
+        console.tick(progress.step, progress.last_eval, progress.total_feedback)
+
+        if progress.done:
+            log_episode(logger, progress, metrics, agent, args, time.time() - episode_start)
+            progress.recent_true_returns = (progress.recent_true_returns + [progress.true_episode_reward])[-10:]
+            if progress.step // args.eval_frequency > (progress.step - progress.episode_step) // args.eval_frequency:
+                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes)
+        if stop or (progress.step % args.checkpoint_every == 0 and progress.step < args.num_train_steps):
+            save_checkpoint(run_dir, parts, rngs, logger)
+            if stop:
+                preempted(run_dir, logger, console, stop[0], progress.step)
+
+    console.close()
+    if progress.last_eval_step != progress.step:
+        # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
+        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes)
+    save_checkpoint(run_dir, parts, rngs, logger)
+    return finish(
+        run_dir, args.keep_checkpoints, logger, progress, dict(agent.networks(), reward_model=reward_model.state_dict())
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Plumbing: run directory, logs, checkpoints (not algorithmic)
+# ----------------------------------------------------------------------------------------------
+def fail(message: str) -> None:
+    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def plan_run(args: Args, max_feedback: int) -> tuple:
+    """(env, run directory, plan) after checking every flag; a bad one ends the run with a one-line error."""
     try:
         check_flags(args)
         env = DMCEnv(args.env, args.seed)
-        episode_length = env.episode_length
-        validate(args, episode_length)
-        variant = VARIANT + (f"_{args.tag}" if args.tag else "")
-        run_dir = run_dir_for(args.output_dir, args.env, variant, args.max_feedback, args.seed)
-        plan = plan_run_dir(run_dir, args.overwrite, args.resume, dataclasses.asdict(args))
-        saved = checkpoint.load(run_dir) if plan == "resume" else None
+        validate(args, env.episode_length)
+        run_dir = run_dir_for(args.output_dir, args.env, variant_name(args), max_feedback, args.seed)
+        return env, run_dir, plan_run_dir(run_dir, args.overwrite, args.resume, dataclasses.asdict(args))
     except ValueError as err:
         fail(str(err))
-    if plan == "finished":
-        print(f"{run_dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
-        return json.loads((run_dir / DONE).read_text())
 
-    rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+
+def variant_name(args: Args) -> str:
+    return VARIANT + (f"_{args.tag}" if args.tag else "")
+
+
+def finished_run(run_dir: Path) -> dict:
+    print(f"{run_dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
+    return json.loads((run_dir / DONE).read_text())
+
+
+def configuration(args: Args, env: DMCEnv, run_dir: Path, device: torch.device) -> dict:
+    """The run's config.json: every flag, where and how it runs, and the feedback schedule it will follow. Warns when
+    fewer sessions than the budget needs fit into the run."""
     schedule = session_schedule(args)
-    config = dict(dataclasses.asdict(args), variant=variant, run_dir=str(run_dir), device=str(device),
-                  episode_length=episode_length, python=platform.python_version(), torch=torch.__version__,
-                  threads=torch.get_num_threads(), sessions=len(schedule), session_steps=[s for s, _ in schedule],
-                  session_queries=[n for _, n in schedule])
-    print(json.dumps(config, indent=2))
     asked = sum(n for _, n in schedule)
     if asked < args.max_feedback:
-        print(f"warning: only {len(schedule)} feedback sessions fit before --num-train-steps {args.num_train_steps}: "
-              f"{asked} of the {args.max_feedback} queries of --max-feedback will be asked", file=sys.stderr)
-    if saved is None:
-        if plan == "restart":
-            print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
+        print(
+            f"warning: only {len(schedule)} feedback sessions fit before --num-train-steps {args.num_train_steps}: "
+            f"{asked} of the {args.max_feedback} queries of --max-feedback will be asked",
+            file=sys.stderr,
+        )
+    return dict(
+        dataclasses.asdict(args),
+        variant=variant_name(args),
+        run_dir=str(run_dir),
+        device=str(device),
+        episode_length=env.episode_length,
+        python=platform.python_version(),
+        torch=torch.__version__,
+        threads=torch.get_num_threads(),
+        sessions=len(schedule),
+        session_steps=[s for s, _ in schedule],
+        session_queries=[n for _, n in schedule],
+    )
+
+
+def open_run_dir(args, run_dir: Path, plan: str, config: dict) -> Optional[dict]:
+    """Prints the configuration, then loads the checkpoint of a resumed run (returned) or creates the run directory
+    of a new one and writes its config.json (None)."""
+    print(json.dumps(config, indent=2))
+    if plan == "resume":
         try:
-            create_run_dir(run_dir, clear=plan == "restart" or args.overwrite)
-        except OSError as err:
-            fail(f"cannot create run directory {run_dir}: {err.strerror}")
-        write_json(run_dir / "config.json", config)
-
-    obs_dim, act_dim = env.obs_dim, env.act_dim
-    agent = SAC(obs_dim, act_dim, args, device)
-    buffer = ReplayBuffer(args.replay_buffer_capacity, obs_dim, act_dim, device)
-    reward_model = RewardEnsemble(obs_dim + act_dim, args, device)
-    prefs = PreferenceBuffer(args.max_feedback, args.segment, obs_dim + act_dim, device)
-    pool = QueryPool(100, episode_length, obs_dim, act_dim)
-    teacher = Teacher(args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip,
-                      args.teacher_eps_equal)
-    entropy_stats = RunningStd(device, args.bpref_quirks)
-    first_session = args.num_seed_steps + args.num_unsup_steps
-    p, obs = Progress(), None
-    recent_true_returns = collections.deque(maxlen=10)
-    metrics: dict = collections.defaultdict(list)
-
-    def snapshot() -> dict:
-        """Everything the rest of the run depends on."""
-        return dict(progress=dataclasses.asdict(p), obs=obs, recent_true_returns=list(recent_true_returns),
-                    metrics={k: torch.stack(v).cpu() for k, v in metrics.items()}, agent=agent.state_dict(),
-                    buffer=buffer.state_dict(), reward_model=reward_model.state_dict(),
-                    reward_opt=reward_model.opt.state_dict(), prefs=prefs.state_dict(), pool=pool.state_dict(),
-                    teacher=dataclasses.asdict(teacher), entropy_stats=vars(entropy_stats).copy(),
-                    env=env.get_state(), eval_env=eval_env.get_state(), rng=checkpoint.rng_state(rngs),
-                    log_rows=logger.row_counts())
-
-    if saved is not None:
-        p = Progress(**saved["progress"])
-        obs = saved["obs"]
-        recent_true_returns.extend(saved["recent_true_returns"])
-        metrics.update({k: list(v.to(device)) for k, v in saved["metrics"].items()})
-        agent.load_state_dict(saved["agent"])
-        buffer.load_state_dict(saved["buffer"])
-        reward_model.load_state_dict(saved["reward_model"])
-        reward_model.opt.load_state_dict(saved["reward_opt"])
-        prefs.load_state_dict(saved["prefs"])
-        pool.load_state_dict(saved["pool"])
-        teacher = dataclasses.replace(teacher, **saved["teacher"])
-        vars(entropy_stats).update({k: v.to(device) if torch.is_tensor(v) else v
-                                    for k, v in saved["entropy_stats"].items()})
-        env.set_state(saved["env"])
-        eval_env.set_state(saved["eval_env"])
-        checkpoint.set_rng_state(saved["rng"], rngs)
-        print(f"resuming {run_dir} at step {p.step}", file=sys.stderr)
+            return checkpoint.load(run_dir)
+        except ValueError as err:
+            fail(str(err))
+    if plan == "restart":
+        print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
     try:
-        logger = RunLogger(run_dir, dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS),
-                           resume=(saved["log_rows"], p.step) if saved is not None else None)
+        create_run_dir(run_dir, clear=plan == "restart" or args.overwrite)
+    except OSError as err:
+        fail(f"cannot create run directory {run_dir}: {err.strerror}")
+    write_json(run_dir / "config.json", config)
+    return None
+
+
+def open_logs(args, run_dir: Path, progress: Progress, saved: Optional[dict], tables: dict, max_feedback: int) -> tuple:
+    """(logger, console): the CSV and TensorBoard logs (a resume truncates them to the checkpoint's rows) and the
+    progress line."""
+    if saved is not None:
+        print(f"resuming {run_dir} at step {progress.step}", file=sys.stderr)
+    try:
+        logger = RunLogger(
+            run_dir,
+            tables,
+            resume=(saved["log_rows"], progress.step) if saved is not None else None,
+            elapsed=progress.elapsed,
+        )
     except ValueError as err:
         fail(str(err))
-    del saved
+    phases = dict(
+        seed=args.num_seed_steps, pretrain=args.num_seed_steps + args.num_unsup_steps, train=args.num_train_steps
+    )
+    return logger, Console(phases, progress.step, args.progress_every, max_feedback)
 
-    stop = []  # the signal that asked the run to stop, checked at every step boundary
 
-    def on_signal(signum, frame):
-        if stop:
-            raise KeyboardInterrupt  # a second signal: stop now
-        stop.append(signum)
+def log_episode(
+    logger: RunLogger, progress: Progress, metrics: UpdateMetrics, agent: SAC, args: Args, duration: float
+) -> None:
+    """The train.csv row of the episode that just ended (none for the episodes of random seed steps)."""
+    row = metrics.means()
+    if progress.step > args.num_seed_steps:
+        row.update(
+            step=progress.step,
+            episode=progress.episode,
+            episode_reward=progress.episode_reward,
+            true_episode_reward=progress.true_episode_reward,
+            total_feedback=progress.total_feedback,
+            labeled_feedback=progress.labeled_feedback,
+            actor_target_entropy=agent.target_entropy,
+            duration=duration,
+            sps=progress.episode_step / duration,
+        )
+        logger.log("train", row, progress.step)
 
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
-        signal.signal(sig, on_signal)
-    start = episode_start = time.time() - p.elapsed
-    console = Console(dict(seed=args.num_seed_steps, pretrain=first_session, train=args.num_train_steps), p.step,
-                      args.progress_every, args.max_feedback)
 
-    def run_eval():
-        mean, std = evaluate(eval_env, agent, args.num_eval_episodes)
-        p.last_eval, p.last_eval_step = mean, p.step
-        logger.log("eval", dict(step=p.step, episode=p.episode, episode_reward=mean, episode_reward_std=std,
-                                true_episode_reward=mean, total_feedback=p.total_feedback,
-                                labeled_feedback=p.labeled_feedback, wall_time=time.time() - start), p.step)
-        console.line(f"eval at step {p.step}: return {mean:.1f} +- {std:.1f} over {args.num_eval_episodes} episodes")
+def evaluate_and_log(
+    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int
+) -> None:
+    mean, std = evaluate(env, agent, episodes)
+    progress.last_eval, progress.last_eval_step = mean, progress.step
+    logger.log(
+        "eval",
+        dict(
+            step=progress.step,
+            episode=progress.episode,
+            episode_reward=mean,
+            episode_reward_std=std,
+            true_episode_reward=mean,
+            total_feedback=progress.total_feedback,
+            labeled_feedback=progress.labeled_feedback,
+            wall_time=time.time() - logger.start,
+        ),
+        progress.step,
+    )
+    console.line(f"eval at step {progress.step}: return {mean:.1f} +- {std:.1f} over {episodes} episodes")
 
-    def feedback_session(first: bool):
-        n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - p.total_feedback)
-        teacher.set_thresholds(np.mean(recent_true_returns) * args.segment / episode_length, first, args.bpref_quirks)
-        t0 = time.time()
-        if first:  # the first session is always uniform (BPref)
-            queries = sample_uniform(pool, n, args, rngs["queries"])
-        else:
-            queries = select_queries(pool, reward_model, prefs, n, args, rngs["queries"])
-        t1 = time.time()
-        kept, labels = teacher.label(queries.r1, queries.r2, rngs["queries"])
-        prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
-        p.total_feedback, p.labeled_feedback = p.total_feedback + n, p.labeled_feedback + len(labels)
-        p.sessions += 1
-        accuracy, epochs = train_reward(reward_model, prefs, args, rngs["queries"])
-        t2 = time.time()
-        buffer.relabel(reward_model)
-        t3 = time.time()
-        r_pearson, r_spearman = reward_correlation(reward_model, pool)
-        logger.log("sessions", dict(step=p.step, session=p.sessions, queries=n, labeled=len(labels),
-                                    total_feedback=p.total_feedback, labeled_feedback=p.labeled_feedback,
-                                    reward_accuracy=accuracy, reward_epochs=epochs, reward_pearson=r_pearson,
-                                    reward_spearman=r_spearman, thres_skip=teacher.thres_skip,
-                                    thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=t2 - t1,
-                                    relabel_time=t3 - t2), p.step)
-        console.line(f"session {p.sessions} at step {p.step}: {n} queries, {len(labels)} labelled, feedback "
-                     f"{p.total_feedback}/{args.max_feedback}, reward accuracy {accuracy:.3f} after {epochs} epochs, "
-                     f"r_hat vs true reward: Pearson {r_pearson:.3f}, Spearman {r_spearman:.3f}, "
-                     f"{time.time() - t0:.1f} s")
 
-    def save_checkpoint():
-        t = time.time()
-        p.elapsed = t - start
-        size = checkpoint.save(run_dir, snapshot())
-        logger.tb.add_scalar("checkpoint/seconds", time.time() - t, p.step)
-        logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, p.step)
+def log_session(logger: RunLogger, console: Console, s: dict, max_feedback: int) -> None:
+    logger.log("sessions", s, s["step"])
+    console.line(
+        f"session {s['session']} at step {s['step']}: {s['queries']} queries, {s['labeled']} labelled, "
+        f"feedback {s['total_feedback']}/{max_feedback}, reward accuracy {s['reward_accuracy']:.3f} after "
+        f"{s['reward_epochs']} epochs, r_hat vs true reward: Pearson {s['reward_pearson']:.3f}, Spearman "
+        f"{s['reward_spearman']:.3f}, {s['select_time'] + s['train_time'] + s['relabel_time']:.1f} s"
+    )
 
-    while p.step < args.num_train_steps:
-        if p.done:
-            obs, p.done = env.reset(), False
-            p.episode_reward = p.true_episode_reward = 0.0
-            p.episode_step, p.episode, episode_start = 0, p.episode + 1, time.time()
 
-        out = None
-        if p.step < args.num_seed_steps:
-            action = rngs["actions"].uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
-        else:
-            action = agent.act(obs, deterministic=False)
+def save_checkpoint(run_dir: Path, parts: dict, rngs: dict, logger: RunLogger) -> None:
+    t = time.time()
+    parts["progress"].elapsed = t - logger.start
+    size = checkpoint.save(run_dir, checkpoint.snapshot(parts, rngs, logger.row_counts()))
+    logger.tb.add_scalar("checkpoint/seconds", time.time() - t, parts["progress"].step)
+    logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, parts["progress"].step)
 
-        if p.step == first_session:
-            feedback_session(first=True)
-            agent.reset_critic()
-            for i in range(args.reset_update):
-                batch = buffer.sample(args.batch_size, rngs["replay"])
-                out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
-            p.interact_count = 0
-        elif p.step > first_session:
-            if p.total_feedback < args.max_feedback and p.interact_count == args.num_interact:
-                feedback_session(first=False)
-                p.interact_count = 0
-            batch = buffer.sample(args.batch_size, rngs["replay"])
-            out = agent.update(*batch, update_target=p.step % args.critic_target_update_frequency == 0)
-        elif p.step > args.num_seed_steps:
-            out = pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"],
-                                  update_target=p.step % args.critic_target_update_frequency == 0)
-        for k, v in (out or {}).items():
-            metrics[k].append(v)
 
-        next_obs, reward, p.done = env.step(action)
-        sa = torch.as_tensor(np.concatenate([obs, action]), device=device)
-        reward_hat = reward_model.predict(sa.unsqueeze(0)).item()
-        p.episode_reward += reward_hat
-        p.true_episode_reward += reward
-        pool.add(obs, action, reward, p.done)
-        buffer.add(obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
-        obs = next_obs
-        p.episode_step, p.step, p.interact_count = p.episode_step + 1, p.step + 1, p.interact_count + 1
-        console.tick(p.step, p.last_eval, p.total_feedback)
-
-        if p.done:
-            duration = time.time() - episode_start
-            if p.step > args.num_seed_steps:
-                row = {k: torch.stack(v).float().mean().item() for k, v in metrics.items()}
-                row.update(step=p.step, episode=p.episode, episode_reward=p.episode_reward,
-                           true_episode_reward=p.true_episode_reward, total_feedback=p.total_feedback,
-                           labeled_feedback=p.labeled_feedback, actor_target_entropy=agent.target_entropy,
-                           duration=duration, sps=p.episode_step / duration)
-                logger.log("train", row, p.step)
-            metrics.clear()
-            recent_true_returns.append(p.true_episode_reward)
-            if p.step // args.eval_frequency > (p.step - p.episode_step) // args.eval_frequency:
-                run_eval()  # at the first episode end at or after each multiple of eval_frequency
-        if stop or (p.step % args.checkpoint_every == 0 and p.step < args.num_train_steps):
-            save_checkpoint()
-            if stop:
-                logger.close()
-                console.close()
-                print(f"stopped by {signal.Signals(stop[0]).name} at step {p.step}; checkpoint written to {run_dir}; "
-                      f"run the same command to resume", file=sys.stderr)
-                raise SystemExit(checkpoint.EXIT_PREEMPTED)
-
-    console.close()
-    if p.last_eval_step != p.step:
-        run_eval()  # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
-    save_checkpoint()
-    save_torch(run_dir / "model_final.pt", dict(actor=agent.actor.state_dict(), critic=agent.critic.state_dict(),
-                                                critic_target=agent.critic_target.state_dict(),
-                                                log_alpha=agent.log_alpha.detach().cpu(),
-                                                reward_model=reward_model.state_dict()))
+def preempted(run_dir: Path, logger: RunLogger, console: Console, signum: int, step: int) -> None:
     logger.close()
-    summary = dict(step=p.step, episode=p.episode, final_eval_return=p.last_eval, total_feedback=p.total_feedback,
-                   labeled_feedback=p.labeled_feedback, sessions=p.sessions, wall_time=time.time() - start)
+    console.close()
+    print(
+        f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint written to {run_dir}; run the same "
+        f"command to resume",
+        file=sys.stderr,
+    )
+    raise SystemExit(checkpoint.EXIT_PREEMPTED)
+
+
+def finish(run_dir: Path, keep_checkpoints: bool, logger: RunLogger, progress: Progress, final_model: dict) -> dict:
+    """Writes model_final.pt and DONE (the run's summary), then removes the checkpoints unless kept."""
+    save_torch(run_dir / "model_final.pt", final_model)
+    logger.close()
+    summary = dict(step=progress.step, episode=progress.episode, final_eval_return=progress.last_eval)
+    summary.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
+    summary.update(sessions=progress.sessions, wall_time=time.time() - logger.start)
     write_json(run_dir / DONE, summary)
-    if not args.keep_checkpoints:
+    if not keep_checkpoints:
         checkpoint.remove(run_dir)  # DONE and model_final.pt hold what a finished run is for
     print(json.dumps(summary))
     return summary

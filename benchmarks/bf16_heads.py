@@ -4,6 +4,7 @@ configuration with the heads in fp32 (the scripts) against the same update with 
 
     python benchmarks/bf16_heads.py --reps 15
 """
+
 import argparse
 import statistics
 import sys
@@ -33,8 +34,13 @@ def main():
     args = pu.resolve(pu.Args(env="quadruped_walk", precision="bf16"))
     agent = pu.SAC(opts.obs_dim, opts.act_dim, args, torch.device("cpu"))
     n = args.batch_size
-    batch = (torch.randn(n, opts.obs_dim), torch.rand(n, opts.act_dim) * 2 - 1, torch.rand(n, 1),
-             torch.randn(n, opts.obs_dim), torch.ones(n, 1))
+    batch = (
+        torch.randn(n, opts.obs_dim),
+        torch.rand(n, opts.act_dim) * 2 - 1,
+        torch.rand(n, 1),
+        torch.randn(n, opts.obs_dim),
+        torch.ones(n, 1),
+    )
     heads = {"fp32 heads": pu.fp32_head, "bf16 throughout": bf16_everywhere}
     times = {k: [] for k in heads}
     for rep in range(opts.reps + 2):  # two warm-up rounds
@@ -46,8 +52,10 @@ def main():
                 times[name].append(time.perf_counter() - t)
     pu.fp32_head = heads["fp32 heads"]
     med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden {args.hidden_dim}x{args.hidden_depth}, "
-          f"batch {n}, bf16 autocast, medians of {opts.reps}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden {args.hidden_dim}x{args.hidden_depth}, "
+        f"batch {n}, bf16 autocast, medians of {opts.reps}"
+    )
     for k, v in med.items():
         print(f"  SAC update, {k}: {v * 1e3:.1f} ms")
     print(f"  fp32 heads / bf16 throughout: {med['fp32 heads'] / med['bf16 throughout']:.3f}x")

@@ -7,6 +7,7 @@ episodes), a full query pool and 1000 labels, writes them with the scripts' chec
 into a temporary directory, and reads them back. The cost per step is the write time spread over
 --checkpoint-every steps (default 20000), given the time of one SAC-phase step.
 """
+
 import argparse
 import statistics
 import sys
@@ -41,28 +42,41 @@ def full_state(env_name: str, steps: int) -> dict:
     obs = torch.from_numpy(rng.normal(size=(steps, od)).astype(np.float32))
     buf.obs[:] = obs
     buf.next_obs[:-1] = obs[1:]  # consecutive transitions: next_obs is the following obs except at episode ends
-    buf.next_obs[T - 1::T] = torch.from_numpy(rng.normal(size=(steps // T, od)).astype(np.float32))
+    buf.next_obs[T - 1 :: T] = torch.from_numpy(rng.normal(size=(steps // T, od)).astype(np.float32))
     buf.act[:] = torch.from_numpy(rng.uniform(-1, 1, size=(steps, ad)).astype(np.float32))
     buf.size, buf.idx = steps, 0
     prefs = pu.PreferenceBuffer(1000, args.segment, od + ad, CPU)
-    prefs.add(*(rng.normal(size=(1000, args.segment, od + ad)).astype(np.float32) for _ in range(2)),
-              rng.integers(0, 2, 1000))
+    prefs.add(
+        *(rng.normal(size=(1000, args.segment, od + ad)).astype(np.float32) for _ in range(2)), rng.integers(0, 2, 1000)
+    )
     pool = pu.QueryPool(100, T, od, ad)
     pool.inputs[:] = 1.0
     agent.update(*buf.sample(args.batch_size, rng), update_target=True)
-    return dict(agent=agent.state_dict(), buffer=buf.state_dict(), reward_model=model.state_dict(),
-                reward_opt=model.opt.state_dict(), prefs=prefs.state_dict(), pool=pool.state_dict(),
-                env=env.get_state())
+    return dict(
+        agent=agent.state_dict(),
+        buffer=buf.state_dict(),
+        reward_model=model.state_dict(),
+        reward_opt=model.opt.state_dict(),
+        prefs=prefs.state_dict(),
+        pool=pool.state_dict(),
+        env=env.state_dict(),
+    )
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--every", type=int, default=20000, help="steps between checkpoints")
-    p.add_argument("--step-seconds", type=float, default=0.22,
-                   help="one SAC-phase step (0.22 s: this CPU, benchmarks/throughput.py)")
+    p.add_argument(
+        "--step-seconds",
+        type=float,
+        default=0.22,
+        help="one SAC-phase step (0.22 s: this CPU, benchmarks/throughput.py)",
+    )
     opts = p.parse_args()
-    print("| env | buffer | checkpoint size | write (fsync) | read | cost per step at --every "
-          f"{opts.every} and {opts.step_seconds} s/step | step time at which it is 2% |")
+    print(
+        "| env | buffer | checkpoint size | write (fsync) | read | cost per step at --every "
+        f"{opts.every} and {opts.step_seconds} s/step | step time at which it is 2% |"
+    )
     print("|---|---|---|---|---|---|---|")
     for env_name, steps in (("walker_walk", 500_000), ("quadruped_walk", 1_000_000)):
         state = full_state(env_name, steps)
@@ -77,8 +91,10 @@ def main():
                 reads.append(time.perf_counter() - t)
         w, r = statistics.median(writes), statistics.median(reads)
         cost = w / (opts.every * opts.step_seconds)
-        print(f"| {env_name} | {steps:,} | {size / 2**20:.0f} MiB | {w:.2f} s | {r:.2f} s | {100 * cost:.3f}% | "
-              f"{w / (0.02 * opts.every) * 1e3:.1f} ms |")
+        print(
+            f"| {env_name} | {steps:,} | {size / 2**20:.0f} MiB | {w:.2f} s | {r:.2f} s | {100 * cost:.3f}% | "
+            f"{w / (0.02 * opts.every) * 1e3:.1f} ms |"
+        )
         del state
 
 

@@ -11,6 +11,7 @@ on the scripts' evaluation env seeds for the reference line. Then plots/compare.
 results table to --out, and this script adds summary.md there: the return at the middle and the end of the
 run (mean, IQM and per seed), the reward correlation of the last feedback session and the wall time of each run.
 """
+
 import argparse
 import csv
 import json
@@ -38,6 +39,7 @@ ONE_THREAD = dict(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 class Arm(NamedTuple):
     """One line of the figure: a sweep cell's variant plus extra flags (a tag keeps its run directory apart)."""
+
     variant: str
     extra: tuple = ()
 
@@ -52,8 +54,9 @@ def resolved(opts):
 def planned(opts) -> list:
     """(cell, name, command, run directory, log file) of every run; the name is the run's variant directory."""
     base = ["--preset", opts.preset, "--num-threads", "1", "--progress-every", "120", *opts.flags]
-    arms = [Arm(v) for v in opts.variants] + ([Arm("uniform", ("--precision", "bf16", "--tag", "bf16"))]
-                                              if opts.bf16 else [])
+    arms = [Arm(v) for v in opts.variants] + (
+        [Arm("uniform", ("--precision", "bf16", "--tag", "bf16"))] if opts.bf16 else []
+    )
     budget, out = resolved(opts).max_feedback, []
     for arm in arms:
         for cell in sweep.cells([opts.env], [arm.variant], [budget], opts.seeds):
@@ -69,8 +72,9 @@ def run_one(command: list, log: Path) -> int:
     with open(log, "a") as f:
         f.write(f"$ {shlex.join(command)}\n")
         f.flush()
-        return subprocess.run(command, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
-                              env={**os.environ, **ONE_THREAD}).returncode
+        return subprocess.run(
+            command, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, **ONE_THREAD}
+        ).returncode
 
 
 def eval_at(run_dir: Path, step: int) -> float:
@@ -102,31 +106,49 @@ def table(runs: list, steps: list, random_returns: list, wall: float, commands: 
     for cell, name, _, run_dir, _ in runs:
         by_arm.setdefault(name, []).append((cell.seed, run_dir))
     head = "| script | " + " | ".join(f"return at {s // 1000}k: mean (IQM) | per seed" for s in steps)
-    lines = [head + " | r_hat vs true reward, last session: Pearson / Spearman |",
-             "|---" * (1 + 2 * len(steps) + 1) + "|"]
+    lines = [
+        head + " | r_hat vs true reward, last session: Pearson / Spearman |",
+        "|---" * (1 + 2 * len(steps) + 1) + "|",
+    ]
     for name, cells in by_arm.items():
         cols = []
         for s in steps:
             values = np.array([eval_at(d, s) for _, d in cells])
             cols += [f"{fmt(values.mean())} ({fmt(iqm(values))})", " / ".join(fmt(v) for v in values)]
         sessions = [last_session(d) for _, d in cells]
-        corr = " ; ".join(f"{float(s['reward_pearson']):.2f} / {float(s['reward_spearman']):.2f}" for s in sessions
-                          if s) or "no feedback"
+        corr = (
+            " ; ".join(f"{float(s['reward_pearson']):.2f} / {float(s['reward_spearman']):.2f}" for s in sessions if s)
+            or "no feedback"
+        )
         lines.append(f"| {name} | " + " | ".join(cols) + f" | {corr} |")
-    lines += ["", f"Random policy (uniform actions, {len(random_returns)} episodes on the evaluation envs): "
-              f"{np.mean(random_returns):.1f} +- {np.std(random_returns):.1f}.", "",
-              "| run | seed | wall time (min) | steps/s |", "|---|---|---|---|"]
+    lines += [
+        "",
+        f"Random policy (uniform actions, {len(random_returns)} episodes on the evaluation envs): "
+        f"{np.mean(random_returns):.1f} +- {np.std(random_returns):.1f}.",
+        "",
+        "| run | seed | wall time (min) | steps/s |",
+        "|---|---|---|---|",
+    ]
     total = 0.0
     for cell, name, _, run_dir, _ in runs:
         done = json.loads((run_dir / DONE).read_text())
         total += done["wall_time"] / 60
-        lines.append(f"| {name} | {cell.seed} | {done['wall_time'] / 60:.1f} | "
-                     f"{done['step'] / done['wall_time']:.0f} |")
+        lines.append(
+            f"| {name} | {cell.seed} | {done['wall_time'] / 60:.1f} | {done['step'] / done['wall_time']:.0f} |"
+        )
     if missing:
         lines += ["", f"Not finished, left out: {', '.join(missing)}."]
-    lines += ["", f"Runs: {total:.0f} min of one-thread run time in all" + (
-        f"; this invocation took {wall / 60:.1f} min wall time" if wall is not None else "") + ".",
-        "", "Command:", "", "    " + commands, ""]
+    lines += [
+        "",
+        f"Runs: {total:.0f} min of one-thread run time in all"
+        + (f"; this invocation took {wall / 60:.1f} min wall time" if wall is not None else "")
+        + ".",
+        "",
+        "Command:",
+        "",
+        "    " + commands,
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -136,15 +158,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--preset", default="small", choices=["small", "paper"])
     p.add_argument("--variants", nargs="+", default=["sac_true_reward", "uniform", "disagreement", "minmax_kmeans"])
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
-                   help="also run pebble_uniform in bf16 on the same seeds")
+    p.add_argument(
+        "--bf16",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also run pebble_uniform in bf16 on the same seeds",
+    )
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel runs, 1 thread each")
     p.add_argument("--output-dir", default="runs/learning")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "learning")
     p.add_argument("--random-episodes", type=int, default=10, help="random-policy episodes per seed")
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
-    p.add_argument("--report", action="store_true",
-                   help="run nothing: the figure and tables from the runs finished so far (the others are listed)")
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="run nothing: the figure and tables from the runs finished so far (the others are listed)",
+    )
     p.add_argument("flags", nargs="*", help="after --: flags for every run")
     opts = p.parse_args(argv)
     if opts.workers < 1:
@@ -190,8 +219,20 @@ def main(argv=None) -> int:
         mean = sum(random_returns) / len(random_returns)
         w.writerows([[opts.env, "random policy", 0, mean], [opts.env, "random policy", args.num_train_steps, mean]])
     dirs = [str(r[3]) for r in finished]
-    compare = [sys.executable, str(ROOT / "plots" / "compare.py"), *dirs, "--out", str(opts.out), "--per-seed",
-               "--band", "ci95", "--last-k", "1", "--reference", str(reference)]
+    compare = [
+        sys.executable,
+        str(ROOT / "plots" / "compare.py"),
+        *dirs,
+        "--out",
+        str(opts.out),
+        "--per-seed",
+        "--band",
+        "ci95",
+        "--last-k",
+        "1",
+        "--reference",
+        str(reference),
+    ]
     subprocess.run(compare, cwd=ROOT, check=True)
     steps = [args.num_train_steps // 2, args.num_train_steps]
     missing = [f"{r[1]} seed {r[0].seed}" for r in todo]

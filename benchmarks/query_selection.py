@@ -10,6 +10,7 @@ untrained, default ensembles). The clustering core is also timed on fixed featur
 pipeline done by scikit-learn (StandardScaler, PCA(0.95, svd_solver='full'), 5 x KMeans(k=2, n_init=1,
 k-means++, max_iter=1000, tol=1e-5) each scored by silhouette, Davies-Bouldin and Calinski-Harabasz).
 """
+
 import argparse
 import importlib
 import statistics
@@ -25,7 +26,15 @@ import torch  # noqa: E402
 
 from common.env import DMCEnv  # noqa: E402
 
-SELECTORS = ["uniform", "disagreement", "entropy", "kcenter", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
+SELECTORS = [
+    "uniform",
+    "disagreement",
+    "entropy",
+    "kcenter",
+    "extreme_disagreement",
+    "fixed_centroids",
+    "minmax_kmeans",
+]
 
 
 def rollout_pool(module, env_name: str, episodes: int, seed: int = 0):
@@ -61,9 +70,13 @@ def sklearn_pipeline(features: np.ndarray, seed: int) -> np.ndarray:
     x = PCA(n_components=0.95, svd_solver="full").fit_transform(StandardScaler().fit_transform(features))
     runs, scores = [], []
     for attempt in range(5):
-        labels = KMeans(2, n_init=1, init="k-means++", max_iter=1000, tol=1e-5, random_state=seed + attempt).fit_predict(x)
+        labels = KMeans(
+            2, n_init=1, init="k-means++", max_iter=1000, tol=1e-5, random_state=seed + attempt
+        ).fit_predict(x)
         runs.append(labels)
-        scores.append((silhouette_score(x, labels), davies_bouldin_score(x, labels), calinski_harabasz_score(x, labels)))
+        scores.append(
+            (silhouette_score(x, labels), davies_bouldin_score(x, labels), calinski_harabasz_score(x, labels))
+        )
     return runs[importlib.import_module("pebble_minmax_kmeans").best_attempt(scores, "combined")]
 
 
@@ -77,7 +90,9 @@ def bench(env_name: str, reps: int, episodes: int) -> list:
         model = mod.RewardEnsemble(dim, args, torch.device("cpu"))
         rng = np.random.default_rng(0)
         prefs = mod.PreferenceBuffer(args.max_feedback, args.segment, dim, torch.device("cpu"))
-        first = mod.sample_uniform(pool, args.reward_batch, args, rng)  # the first session's labels (k-center's reference)
+        first = mod.sample_uniform(
+            pool, args.reward_batch, args, rng
+        )  # the first session's labels (k-center's reference)
         prefs.add(first.sa1, first.sa2, np.zeros(args.reward_batch, dtype=np.int64))
         t = median_time(lambda: mod.select_queries(pool, model, prefs, args.reward_batch, args, rng), reps)
         rows.append((env_name, f"pebble_{name}.select_queries (100 of 1000)", t))
@@ -89,8 +104,10 @@ def bench(env_name: str, reps: int, episodes: int) -> list:
     rng = np.random.default_rng(0)
     ours = median_time(lambda: mm.cluster_select(features, 100, args, rng), reps)
     theirs = median_time(lambda: sklearn_pipeline(features, 0), reps)
-    rows += [(env_name, f"minmax core on fixed features ({features.shape[1]} features, {components} PCA components)", ours),
-             (env_name, "scikit-learn pipeline on the same features", theirs)]
+    rows += [
+        (env_name, f"minmax core on fixed features ({features.shape[1]} features, {components} PCA components)", ours),
+        (env_name, "scikit-learn pipeline on the same features", theirs),
+    ]
     return rows, ours / theirs
 
 
@@ -101,8 +118,12 @@ def main():
     p.add_argument("--episodes", type=int, default=20, help="random-action episodes in the query pool")
     p.add_argument("--out", type=Path)
     opts = p.parse_args()
-    lines = [f"torch {torch.__version__}, numpy {np.__version__}, {torch.get_num_threads()} threads", "",
-             "| env | what | median time |", "|---|---|---|"]
+    lines = [
+        f"torch {torch.__version__}, numpy {np.__version__}, {torch.get_num_threads()} threads",
+        "",
+        "| env | what | median time |",
+        "|---|---|---|",
+    ]
     ratios = {}
     for env_name in opts.envs:
         rows, ratios[env_name] = bench(env_name, opts.reps, opts.episodes)

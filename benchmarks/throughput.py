@@ -10,6 +10,7 @@ of a full 1M buffer). The reference is a bare fp32 SAC update of the same networ
 below (plain MLPs, default Adam), timed interleaved with ours so machine noise hits both alike.
 A separate process measures the peak memory of a quadruped_walk run with a 1M-transition buffer.
 """
+
 import argparse
 import json
 import math
@@ -177,13 +178,18 @@ def bench_env(env_name: str, reps: int) -> list:
             per_step_extras(a)
             state["step"] += 1
 
-        fns = {"sac": sac_phase_step, "pretrain": pretrain_step,
-               "act": lambda: agent.act(state["obs"], deterministic=False),
-               "r_hat": lambda: model.predict(torch.zeros(1, obs_dim + act_dim)).item()}
+        fns = {
+            "sac": sac_phase_step,
+            "pretrain": pretrain_step,
+            "act": lambda: agent.act(state["obs"], deterministic=False),
+            "r_hat": lambda: model.predict(torch.zeros(1, obs_dim + act_dim)).item(),
+        }
         if precision == "fp32":
             bare = BareSAC(obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
             fns["bare"] = lambda: bare.update(*buf.sample(args.batch_size, rng))
-            fns["update"] = lambda: float(agent.update(*buf.sample(args.batch_size, rng), update_target=True)["critic_loss"])
+            fns["update"] = lambda: float(
+                agent.update(*buf.sample(args.batch_size, rng), update_target=True)["critic_loss"]
+            )
         results[precision] = interleaved(fns, reps)
         for _ in range(1000):  # fill the query pool with one real episode at least
             per_step_extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
@@ -196,16 +202,22 @@ def bench_env(env_name: str, reps: int) -> list:
             Teacher().label(q.r1, q.r2, rng)
 
         prefs = pu.PreferenceBuffer(1000, args.segment, obs_dim + act_dim, CPU)
-        prefs.add(rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32),
-                  rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32), rng.integers(0, 2, 1000))
+        prefs.add(
+            rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32),
+            rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32),
+            rng.integers(0, 2, 1000),
+        )
         big = pu.ReplayBuffer(1_000_000, obs_dim, act_dim, CPU)
         fill_buffer(big, 1_000_000, rng)
         relabel = statistics.median(timed(lambda: big.relabel(model), 2, 1))
         big = None  # free the 1M buffer before the next precision
         results[precision].update(
             sampling=statistics.median(timed(session_sampling, reps)),
-            reward_epoch=statistics.median(timed(lambda: pu.train_reward_epoch(model, prefs, rng), max(2, reps // 3), 1)),
-            relabel=relabel)
+            reward_epoch=statistics.median(
+                timed(lambda: pu.train_reward_epoch(model, prefs, rng), max(2, reps // 3), 1)
+            ),
+            relabel=relabel,
+        )
 
     f, b = results["fp32"], results["bf16"]
     bare = f["bare"]
@@ -220,8 +232,13 @@ def bench_env(env_name: str, reps: int) -> list:
         (env_name, "session: reward epoch over 1000 labels", f["reward_epoch"], b["reward_epoch"]),
         (env_name, "session: relabel 1M transitions", f["relabel"], b["relabel"]),
     ]
-    return rows, {"sac_ratio": f["sac"] / bare, "pretrain_ratio": f["pretrain"] / bare, "update_ratio": f["update"] / bare,
-                  "sac_ratio_bf16": b["sac"] / bare, "relabel_1m_s": f["relabel"]}
+    return rows, {
+        "sac_ratio": f["sac"] / bare,
+        "pretrain_ratio": f["pretrain"] / bare,
+        "update_ratio": f["update"] / bare,
+        "sac_ratio_bf16": b["sac"] / bare,
+        "relabel_1m_s": f["relabel"],
+    }
 
 
 def peak_memory(env_name: str, capacity: int) -> float:
@@ -245,6 +262,13 @@ def peak_memory(env_name: str, capacity: int) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
+def duration(t) -> str:
+    """A measured time per operation as ms and a rate, or seconds; blank where not measured."""
+    if t is None:
+        return ""
+    return f"{t * 1e3:.1f} ms ({1 / t:,.0f}/s)" if t < 1 else f"{t:.2f} s"
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", nargs="+", default=["walker_walk", "quadruped_walk"])
@@ -255,22 +279,31 @@ def main():
     if opts.memory_only:
         print(json.dumps({"peak_gib": peak_memory(opts.memory_only, 1_000_000)}))
         return
-    lines = [f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden 1024x2, batch 1024", "",
-             "| env | phase | fp32 | bf16 |", "|---|---|---|---|"]
+    lines = [
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden 1024x2, batch 1024",
+        "",
+        "| env | phase | fp32 | bf16 |",
+        "|---|---|---|---|",
+    ]
     summary = {}
     for env_name in opts.envs:
         rows, ratios = bench_env(env_name, opts.reps)
         summary[env_name] = ratios
         for env, phase, t32, t16 in rows:
-            fmt = lambda t: "" if t is None else (f"{t * 1e3:.1f} ms ({1 / t:,.0f}/s)" if t < 1 else f"{t:.2f} s")
-            lines.append(f"| {env} | {phase} | {fmt(t32)} | {fmt(t16)} |")
+            lines.append(f"| {env} | {phase} | {duration(t32)} | {duration(t16)} |")
         proc = subprocess.run([sys.executable, __file__, "--memory-only", env_name], capture_output=True, text=True)
         summary[env_name]["peak_gib_1m"] = json.loads(proc.stdout.strip().splitlines()[-1])["peak_gib"]
-    lines += ["", "| env | SAC phase / bare update | pre-training / bare | our update / bare | SAC phase bf16 / bare fp32 "
-              "| relabel 1M (fp32) | peak memory, 1M buffer |", "|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| env | SAC phase / bare update | pre-training / bare | our update / bare | SAC phase bf16 / bare fp32 "
+        "| relabel 1M (fp32) | peak memory, 1M buffer |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for env, s in summary.items():
-        lines.append(f"| {env} | {s['sac_ratio']:.2f}x | {s['pretrain_ratio']:.2f}x | {s['update_ratio']:.2f}x | "
-                     f"{s['sac_ratio_bf16']:.2f}x | {s['relabel_1m_s']:.2f} s | {s['peak_gib_1m']:.2f} GiB |")
+        lines.append(
+            f"| {env} | {s['sac_ratio']:.2f}x | {s['pretrain_ratio']:.2f}x | {s['update_ratio']:.2f}x | "
+            f"{s['sac_ratio_bf16']:.2f}x | {s['relabel_1m_s']:.2f} s | {s['peak_gib_1m']:.2f} GiB |"
+        )
     text = "\n".join(lines)
     print(text)
     if opts.out:

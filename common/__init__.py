@@ -6,6 +6,7 @@ dm_control are imported (a user's own values win):
   MUJOCO_GL=disable      no rendering (import of dm_control.suite otherwise looks for a display)
   MKL_CBWR=AVX512        bitwise-reproducible multi-threaded fp32 MKL kernels on AVX-512 CPUs (same speed)
 """
+
 import os
 
 

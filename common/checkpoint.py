@@ -1,6 +1,9 @@
-"""Checkpoint files: atomic writes, the previous good checkpoint kept, random-generator state."""
+"""Checkpoints: a run's parts and random generators, written atomically with the previous good one kept; stop
+signals turned into a checkpoint at the next step."""
+
 import os
 import random
+import signal
 import sys
 from pathlib import Path
 
@@ -12,8 +15,12 @@ EXIT_PREEMPTED = 75  # exit status after a stop signal: checkpoint written, reru
 
 
 def rng_state(generators: dict) -> dict:
-    state = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state(),
-                 generators={k: g.bit_generator.state for k, g in generators.items()})
+    state = dict(
+        python=random.getstate(),
+        numpy=np.random.get_state(),
+        torch=torch.get_rng_state(),
+        generators={k: g.bit_generator.state for k, g in generators.items()},
+    )
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -27,6 +34,33 @@ def set_rng_state(state: dict, generators: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
     for k, g in generators.items():
         g.bit_generator.state = state["generators"][k]
+
+
+def snapshot(parts: dict, generators: dict, log_rows: dict) -> dict:
+    """Everything the rest of a run depends on: each part's state_dict, the random generators, the log lengths."""
+    return dict({name: part.state_dict() for name, part in parts.items()}, rng=rng_state(generators), log_rows=log_rows)
+
+
+def restore(parts: dict, generators: dict, state: dict) -> None:
+    """The inverse of snapshot: a restored run continues bit for bit."""
+    for name, part in parts.items():
+        part.load_state_dict(state[name])
+    set_rng_state(state["rng"], generators)
+
+
+def catch_stop_signals() -> list:
+    """SIGTERM, SIGINT and SIGUSR1 (Slurm's warning before the time limit) append their number to the returned list,
+    which the loop checks at every step boundary; a second signal stops at once (KeyboardInterrupt)."""
+    stop = []
+
+    def on_signal(signum, frame):
+        if stop:
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+        signal.signal(sig, on_signal)
+    return stop
 
 
 def _fsync_dir(path: Path) -> None:
@@ -87,7 +121,11 @@ def load(run_dir: Path) -> dict:
         except Exception as err:  # empty, truncated or corrupt file: any unpickling error
             errors.append(f"{name} is unreadable ({type(err).__name__})")
             if name == LATEST and (run_dir / PREVIOUS).exists():
-                print(f"warning: checkpoint {path} is unreadable ({type(err).__name__}: {err}); trying the previous one",
-                      file=sys.stderr)
-    raise ValueError(f"no readable checkpoint in {run_dir}: {', '.join(errors)}; restore a good checkpoint file there, "
-                     f"or pass --overwrite to run it again from step 0 (its logs are replaced)")
+                print(
+                    f"warning: checkpoint {path} is unreadable ({type(err).__name__}: {err}); trying the previous one",
+                    file=sys.stderr,
+                )
+    raise ValueError(
+        f"no readable checkpoint in {run_dir}: {', '.join(errors)}; restore a good checkpoint file there, "
+        f"or pass --overwrite to run it again from step 0 (its logs are replaced)"
+    )

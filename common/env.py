@@ -1,4 +1,5 @@
 """dm_control suite tasks behind a minimal step/reset interface (BPref's dmc2gym, without gym)."""
+
 import numpy as np
 
 
@@ -46,7 +47,7 @@ class DMCEnv:
         ts = self._env.step(a.astype(np.float32))
         return self._flat(ts.observation), float(ts.reward or 0.0), ts.last()
 
-    def get_state(self) -> dict:
+    def state_dict(self) -> dict:
         """Everything the env's future depends on: MuJoCo's full integration state, the step counter and the
         task's random state (initial states of later episodes)."""
         import mujoco
@@ -55,11 +56,15 @@ class DMCEnv:
         m, d = self._env.physics.model.ptr, self._env.physics.data.ptr
         physics = np.empty(mujoco.mj_stateSize(m, spec))
         mujoco.mj_getState(m, d, physics, spec)
-        return dict(physics=physics, step_count=self._env._step_count, reset_next_step=self._env._reset_next_step,
-                    task_random=self._env.task.random.get_state())
+        return dict(
+            physics=physics,
+            step_count=self._env._step_count,
+            reset_next_step=self._env._reset_next_step,
+            task_random=self._env.task.random.get_state(),
+        )
 
-    def set_state(self, state: dict) -> None:
-        """Restores get_state(); the forward pass recomputes derived quantities, so stepping continues bit-exactly."""
+    def load_state_dict(self, state: dict) -> None:
+        """Restores state_dict(); the forward pass recomputes derived quantities, so stepping continues bit-exactly."""
         import mujoco
 
         m, d = self._env.physics.model.ptr, self._env.physics.data.ptr

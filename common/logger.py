@@ -3,6 +3,7 @@
 A resumed run truncates every CSV to the rows it had at its checkpoint and restarts TensorBoard with
 purge_step at the checkpoint's step (re-emitting the kept rows logged at that step), so the logs read as
 if the run had never stopped."""
+
 import collections
 import csv
 import math
@@ -28,7 +29,7 @@ class CSVLog:
                 raise ValueError(f"{path} does not match its checkpoint (header or row count)")
             tmp = path.with_name(path.name + ".tmp")
             with open(tmp, "w", newline="") as f:
-                f.writelines(lines[:keep_rows + 1])
+                f.writelines(lines[: keep_rows + 1])
                 f.flush()
                 os.fsync(f.fileno())
             tmp.replace(path)
@@ -55,14 +56,19 @@ class CSVLog:
 
 class RunLogger:
     """One CSV per table (train, eval, sessions) plus TensorBoard events under run_dir/tb.
-    resume: (row counts per table, step) of a checkpoint to continue from."""
+    resume: (row counts per table, step) of a checkpoint to continue from; elapsed: the wall-clock seconds of its
+    earlier parts, so that `start` is the run's start over all its resumes."""
 
-    def __init__(self, run_dir: Path, tables: dict, resume: tuple = None):
+    def __init__(self, run_dir: Path, tables: dict, resume: tuple = None, elapsed: float = 0.0):
         from torch.utils.tensorboard import SummaryWriter
 
+        self.start = time.time() - elapsed
+
         rows, step = resume if resume else ({}, None)
-        self.tables = {name: CSVLog(run_dir / f"{name}.csv", cols, rows.get(name) if resume else None)
-                       for name, cols in tables.items()}
+        self.tables = {
+            name: CSVLog(run_dir / f"{name}.csv", cols, rows.get(name) if resume else None)
+            for name, cols in tables.items()
+        }
         self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=step)
         if resume:
             for name in tables:
@@ -109,8 +115,15 @@ class Console:
 
         self.phases, self.every, self.max_feedback, self.window = phases, every, max_feedback, window
         self.total = list(phases.values())[-1]
-        self.bar = tqdm(total=self.total, initial=initial, unit="step", dynamic_ncols=True, disable=None,
-                        mininterval=1.0, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        self.bar = tqdm(
+            total=self.total,
+            initial=initial,
+            unit="step",
+            dynamic_ncols=True,
+            disable=None,
+            mininterval=1.0,
+            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",
+        )
         self.samples = collections.deque()  # (time, step) in the current phase, about one a second
         self.rate = None
         self.last_line = time.time()
@@ -126,8 +139,9 @@ class Console:
 
     def status(self, step: int, last_eval: float, feedback: int) -> str:
         rate = "-" if self.rate is None else f"{self.rate:.1f}"
-        text = f"{self.phase(step)} {rate} steps/s eta={clock(self.eta(step))} eval=" + \
-            ("-" if math.isnan(last_eval) else f"{last_eval:.1f}")
+        text = f"{self.phase(step)} {rate} steps/s eta={clock(self.eta(step))} eval=" + (
+            "-" if math.isnan(last_eval) else f"{last_eval:.1f}"
+        )
         return text + (f" feedback={feedback}/{self.max_feedback}" if self.max_feedback else "")
 
     def tick(self, step: int, last_eval: float, feedback: int) -> None:

@@ -1,4 +1,5 @@
 """Run directories: a pure function of the arguments, never overwritten by accident; atomic writes."""
+
 import dataclasses
 import json
 import math
@@ -29,8 +30,15 @@ def check_writable(path: Path) -> None:
 
 # Flags that do not change a run's results: not part of its identity, free to change between a run and its resume
 # (another core count, a moved output directory, a longer checkpoint interval).
-IGNORED_FLAGS = ("resume", "overwrite", "checkpoint_every", "keep_checkpoints", "num_threads", "output_dir",
-                 "progress_every")
+IGNORED_FLAGS = (
+    "resume",
+    "overwrite",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "num_threads",
+    "output_dir",
+    "progress_every",
+)
 MAX_SEED = 2**32 - 1 - 1_000_000  # dm_control seeds are 32-bit; the evaluation env uses seed + 1,000,000
 TAG = re.compile(r"[A-Za-z0-9._-]*")
 
@@ -72,8 +80,10 @@ def plan_run_dir(path: Path, overwrite: bool, resume: str, args: dict) -> str:
         raise ValueError(f"run directory {path} already holds {state}; pass --overwrite to replace it")
     differs = config_differences(path, args)
     if differs:
-        raise ValueError(f"run directory {path} holds a run with other flags ({', '.join(differs[:5])}); "
-                         f"pass --tag to keep both or --overwrite to replace it")
+        raise ValueError(
+            f"run directory {path} holds a run with other flags ({', '.join(differs[:5])}); "
+            f"pass --tag to keep both or --overwrite to replace it"
+        )
     if finished:
         return "finished"
     return "resume" if checkpoint.exists(path) else "restart"

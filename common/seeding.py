@@ -1,10 +1,15 @@
 """Seeding: one seed drives every random stream of a run, each stream its own generator."""
+
 import random
 
 import numpy as np
 import torch
 
-STREAMS = ("replay", "queries", "actions")  # SAC minibatches | query sampling, teacher, reward training | seed-phase actions
+STREAMS = (
+    "replay",
+    "queries",
+    "actions",
+)  # SAC minibatches | query sampling, teacher, reward training | seed-phase actions
 
 
 def seed_everything(seed: int, deterministic: bool, num_threads: int = 0) -> dict:

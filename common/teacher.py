@@ -1,5 +1,7 @@
 """The B-Pref simulated teacher (BPref reward_model.py, RewardModel.get_label): oracle, stochastic, myopic,
 mistake, skip, equal; thresholds as train_PEBBLE.py:237-239 and 274-276 set them."""
+
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +25,12 @@ class Teacher:
         twice = bpref_quirks and not first_session
         self.thres_skip = mean_segment_return * self.eps_skip * (self.eps_skip if twice else 1.0)
         self.thres_equal = mean_segment_return * self.eps_equal * (self.eps_equal if twice else 1.0)
+
+    def state_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self).update(state)
 
     def label(self, r1: np.ndarray, r2: np.ndarray, rng: np.random.Generator):
         """Labels pairs of segments from their true per-step rewards r1, r2 of shape (n, H).

@@ -21,6 +21,7 @@ Runs without evaluation rows or with unreadable files are skipped, each with its
 last row is dropped with a note, so it works on a sweep that is still running; a path that does not exist is
 an error. --reference CSV (columns env, label, step, return) adds dashed reference curves.
 """
+
 import argparse
 import csv
 import glob
@@ -33,10 +34,29 @@ from typing import NamedTuple
 import numpy as np
 
 NEEDED = ("step", "episode_reward", "total_feedback")
-KNOWN_VARIANTS = ("pebble_uniform", "pebble_minmax_kmeans", "pebble_fixed_centroids", "pebble_extreme_disagreement",
-                  "pebble_disagreement", "pebble_entropy", "sac_true_reward", "pebble_kcenter")
-PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#111111", "#e377c2", "#17becf",
-           "#bcbd22", "#7f7f7f")
+KNOWN_VARIANTS = (
+    "pebble_uniform",
+    "pebble_minmax_kmeans",
+    "pebble_fixed_centroids",
+    "pebble_extreme_disagreement",
+    "pebble_disagreement",
+    "pebble_entropy",
+    "sac_true_reward",
+    "pebble_kcenter",
+)
+PALETTE = (
+    "#1f77b4",
+    "#d62728",
+    "#2ca02c",
+    "#9467bd",
+    "#ff7f0e",
+    "#8c564b",
+    "#111111",
+    "#e377c2",
+    "#17becf",
+    "#bcbd22",
+    "#7f7f7f",
+)
 BUDGET_STYLES = ("-", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))
 
 
@@ -176,7 +196,7 @@ def curve(runs, grid: np.ndarray, x: str = "step", band: str = "std", min_seeds:
     if enough.any():  # one stretch: from the first point with enough seeds to the first point after it without
         first = int(np.argmax(enough))
         gaps = np.flatnonzero(~enough[first:])
-        keep[first:first + (gaps[0] if len(gaps) else len(enough) - first)] = True
+        keep[first : first + (gaps[0] if len(gaps) else len(enough) - first)] = True
     y, n, g = y[:, keep], n[keep], grid[keep]
     mean = np.nanmean(y, 0) if y.size else np.zeros(0)
     if band == "ci95":
@@ -195,7 +215,7 @@ def iqm(scores: np.ndarray) -> float:
     """Interquartile mean: the mean of the middle 50% (scipy.stats.trim_mean(x, 0.25), as rliable)."""
     s = np.sort(np.asarray(scores, dtype=np.float64))
     cut = int(0.25 * len(s))
-    return float(s[cut:len(s) - cut].mean())
+    return float(s[cut : len(s) - cut].mean())
 
 
 def final_returns(runs, last_k: int) -> np.ndarray:
@@ -216,11 +236,23 @@ def summarise(groups: dict, last_k: int, threshold, baseline: str) -> list:
         lo, hi = bootstrap_ci(finals, iqm) if len(finals) > 1 else (finals[0], finals[0])
         span = c.x[-1] - c.x[0]
         reach = np.flatnonzero(c.mean >= threshold) if threshold is not None else []
-        rows.append(dict(env=env, variant=variant, budget=budget, seeds=len(runs), final_mean=float(finals.mean()),
-                         final_std=float(finals.std(ddof=1)) if len(finals) > 1 else 0.0, max_return=float(c.mean.max()),
-                         auc=float(np.trapezoid(c.mean, c.x) / span) if span > 0 else float(c.mean[0]),
-                         steps_to_threshold=float(c.x[reach[0]]) if len(reach) else float("nan"),
-                         iqm=iqm(finals), iqm_lo=float(lo), iqm_hi=float(hi), last_step=float(c.x[-1])))
+        rows.append(
+            dict(
+                env=env,
+                variant=variant,
+                budget=budget,
+                seeds=len(runs),
+                final_mean=float(finals.mean()),
+                final_std=float(finals.std(ddof=1)) if len(finals) > 1 else 0.0,
+                max_return=float(c.mean.max()),
+                auc=float(np.trapezoid(c.mean, c.x) / span) if span > 0 else float(c.mean[0]),
+                steps_to_threshold=float(c.x[reach[0]]) if len(reach) else float("nan"),
+                iqm=iqm(finals),
+                iqm_lo=float(lo),
+                iqm_hi=float(hi),
+                last_step=float(c.x[-1]),
+            )
+        )
     index = {(r["env"], r["variant"], r["budget"]): r for r in rows}
     for r in rows:
         base = index.get((r["env"], baseline, r["budget"]))
@@ -236,22 +268,30 @@ def write_tables(rows: list, out: Path, last_k: int, threshold, baseline: str) -
         w.writeheader()
         w.writerows(rows)
     thr = f"steps to {threshold:g}" if threshold is not None else "steps to threshold"
-    lines = [f"| env | variant | budget | seeds | final return (last {last_k} evals) | max return | AUC (mean return) "
-             f"| {thr} | IQM [95% CI] | final vs {baseline} | max vs {baseline} |", "|" + "---|" * 11]
+    lines = [
+        f"| env | variant | budget | seeds | final return (last {last_k} evals) | max return | AUC (mean return) "
+        f"| {thr} | IQM [95% CI] | final vs {baseline} | max vs {baseline} |",
+        "|" + "---|" * 11,
+    ]
+
     def pct(v):
         return "-" if np.isnan(v) else f"{v:+.2f}%"
 
     for r in rows:
         reach = "-" if np.isnan(r["steps_to_threshold"]) else f"{r['steps_to_threshold']:,.0f}"
-        lines.append(f"| {r['env']} | {r['variant']} | {r['budget'] or '-'} | {r['seeds']} | {r['final_mean']:.1f} +- "
-                     f"{r['final_std']:.1f} | {r['max_return']:.1f} | {r['auc']:.1f} | {reach} | "
-                     f"{r['iqm']:.1f} [{r['iqm_lo']:.1f}, {r['iqm_hi']:.1f}] | {pct(r['final_vs_baseline_pct'])} | "
-                     f"{pct(r['max_vs_baseline_pct'])} |")
+        lines.append(
+            f"| {r['env']} | {r['variant']} | {r['budget'] or '-'} | {r['seeds']} | {r['final_mean']:.1f} +- "
+            f"{r['final_std']:.1f} | {r['max_return']:.1f} | {r['auc']:.1f} | {reach} | "
+            f"{r['iqm']:.1f} [{r['iqm_lo']:.1f}, {r['iqm_hi']:.1f}] | {pct(r['final_vs_baseline_pct'])} | "
+            f"{pct(r['max_vs_baseline_pct'])} |"
+        )
     (out / "results.md").write_text("\n".join(lines) + "\n")
 
 
 def label(variant: str, budget: int, n: int) -> str:
-    return f"{variant} ({budget} labels, {n} seed{'s' * (n != 1)})" if budget else f"{variant} ({n} seed{'s' * (n != 1)})"
+    return (
+        f"{variant} ({budget} labels, {n} seed{'s' * (n != 1)})" if budget else f"{variant} ({n} seed{'s' * (n != 1)})"
+    )
 
 
 def save(fig, path: Path, formats) -> list:
@@ -277,8 +317,14 @@ def plot_env(env: str, groups: dict, opts, references: list) -> list:
         c = curve(runs, grid, opts.x, opts.band, opts.min_seeds)
         if not len(c.x):
             continue
-        ax.plot(c.x, c.mean, color=colour(variant), linestyle=style.get(budget, "-"), linewidth=2,
-                label=label(variant, budget, len(runs)))
+        ax.plot(
+            c.x,
+            c.mean,
+            color=colour(variant),
+            linestyle=style.get(budget, "-"),
+            linewidth=2,
+            label=label(variant, budget, len(runs)),
+        )
         ax.fill_between(c.x, c.lo, c.hi, color=colour(variant), alpha=0.18, linewidth=0)
     for ref in (r for r in references if r["env"] == env):
         ax.plot(ref["x"], ref["y"], color="0.35", linestyle="--", linewidth=1.5, label=f"{ref['label']} (reference)")
@@ -302,13 +348,18 @@ def plot_env(env: str, groups: dict, opts, references: list) -> list:
             for (_, variant, budget), runs in sorted(env_groups.items()):
                 for r in (r for r in runs if r.seed == seed):
                     xr, yr = points(r, opts.x)
-                    ax.plot(xr, yr, color=colour(variant), linestyle=style.get(budget, "-"),
-                            label=label(variant, budget, 1).replace(", 1 seed", ""))
+                    ax.plot(
+                        xr,
+                        yr,
+                        color=colour(variant),
+                        linestyle=style.get(budget, "-"),
+                        label=label(variant, budget, 1).replace(", 1 seed", ""),
+                    )
             ax.set_title(f"seed {seed}", fontsize=10)
             ax.grid(alpha=0.3)
             ax.set_xlabel("environment steps" if opts.x == "step" else "labels used")
             ax.set_ylabel("episode return")
-        for ax in list(axes.flat)[len(seeds):]:
+        for ax in list(axes.flat)[len(seeds) :]:
             ax.axis("off")
         handles, labels = axes.flat[0].get_legend_handles_labels()
         fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
@@ -331,7 +382,10 @@ def read_references(path: Path) -> list:
     curves = {}
     for r in rows:
         curves.setdefault((r["env"], r["label"]), []).append((float(r["step"]), float(r["return"])))
-    return [dict(env=e, label=l, x=np.array(sorted(v))[:, 0], y=np.array(sorted(v))[:, 1]) for (e, l), v in curves.items()]
+    return [
+        dict(env=e, label=name, x=np.array(sorted(v))[:, 0], y=np.array(sorted(v))[:, 1])
+        for (e, name), v in curves.items()
+    ]
 
 
 def main(argv=None) -> int:
@@ -375,8 +429,11 @@ def main(argv=None) -> int:
     except InputError as err:
         print(f"compare.py: error: {err}", file=sys.stderr)
         return 2
-    print(f"{len(runs)} runs in {len(groups)} lines; wrote " + ", ".join(map(str, written)) +
-          f", {opts.out / 'results.md'}, {opts.out / 'results.csv'}")
+    print(
+        f"{len(runs)} runs in {len(groups)} lines; wrote "
+        + ", ".join(map(str, written))
+        + f", {opts.out / 'results.md'}, {opts.out / 'results.csv'}"
+    )
     print((opts.out / "results.md").read_text())
     return 0
 

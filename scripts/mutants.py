@@ -8,6 +8,7 @@ timeline test (tests/test_timeline.py) fails on every one.
 Each mutant is a textual replacement in a copy of the script (the original is never touched); the test
 loads the copy through CLEANPEBBLE_TIMELINE_SCRIPT. Exit status 1 if any mutant survives.
 """
+
 import argparse
 import os
 import subprocess
@@ -22,101 +23,132 @@ SCRIPT = ROOT / "pebble_uniform.py"
 MUTANTS = {
     "target_every_reset_update": (
         "target network updated after every reset update",
-        "update_target=i % args.critic_target_update_frequency == 0", "update_target=True"),
+        "update_target=i % args.critic_target_update_frequency == 0",
+        "update_target=True",
+    ),
     "target_every_step": (
         "target network updated at every env step after the first session",
-        "out = agent.update(*batch, update_target=p.step % args.critic_target_update_frequency == 0)",
-        "out = agent.update(*batch, update_target=True)"),
+        'metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), update_target))',
+        'metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), True))',
+    ),
     "target_odd_steps": (
         "target updates on odd instead of even env steps",
-        "out = agent.update(*batch, update_target=p.step % args.critic_target_update_frequency == 0)",
-        "out = agent.update(*batch, update_target=p.step % args.critic_target_update_frequency == 1)"),
+        "update_target = progress.step % args.critic_target_update_frequency == 0",
+        "update_target = progress.step % args.critic_target_update_frequency == 1",
+    ),
     "pretrain_target_every_step": (
         "target network updated at every pre-training step",
-        "update_target=p.step % args.critic_target_update_frequency == 0)\n        for k",
-        "update_target=True)\n        for k"),
+        'pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"], update_target)',
+        'pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"], True)',
+    ),
     "relabel_first_only": (
         "no relabelling after later sessions",
-        "        buffer.relabel(reward_model)\n", "        if first:\n            buffer.relabel(reward_model)\n"),
-    "relabel_never": (
-        "no relabelling at all",
-        "        buffer.relabel(reward_model)\n", "\n"),
+        "                buffer.relabel(reward_model)\n",
+        "                if progress.sessions == 1:\n                    buffer.relabel(reward_model)\n",
+    ),
+    "relabel_never": ("no relabelling at all", "                buffer.relabel(reward_model)\n", ""),
     "relabel_before_training": (
         "the buffer relabelled before the reward model learns the new labels",
-        "        accuracy, epochs = train_reward(reward_model, prefs, args, rngs[\"queries\"])\n        t2 = time.time()\n"
-        "        buffer.relabel(reward_model)\n",
-        "        buffer.relabel(reward_model)\n        accuracy, epochs = train_reward(reward_model, prefs, args, "
-        "rngs[\"queries\"])\n        t2 = time.time()\n"),
+        "                session = feedback_session(progress, pool, reward_model, prefs, teacher, args, "
+        'rngs["queries"])\n'
+        "                # relabel the replay buffer with the new reward\n                t = time.time()\n"
+        "                buffer.relabel(reward_model)\n",
+        "                t = time.time()\n                buffer.relabel(reward_model)\n"
+        "                session = feedback_session(progress, pool, reward_model, prefs, teacher, args, "
+        'rngs["queries"])\n',
+    ),
     "relabel_partial": (
         "relabelling skips the newest transition",
-        "e = min(s + chunk, self.size)", "e = min(s + chunk, self.size - 1)"),
+        "e = min(s + chunk, self.size)",
+        "e = min(s + chunk, self.size - 1)",
+    ),
     "eval_stochastic": (
         "stochastic actions in evaluation",
-        "agent.act(obs, deterministic=True)", "agent.act(obs, deterministic=False)"),
+        "agent.act(obs, deterministic=True)",
+        "agent.act(obs, deterministic=False)",
+    ),
     "train_deterministic": (
         "deterministic actions in training",
-        "action = agent.act(obs, deterministic=False)", "action = agent.act(obs, deterministic=True)"),
-    "no_critic_reset": (
-        "no critic reset at the first session",
-        "            agent.reset_critic()\n", ""),
+        "action = agent.act(progress.obs, deterministic=False)",
+        "action = agent.act(progress.obs, deterministic=True)",
+    ),
+    "no_critic_reset": ("no critic reset at the first session", "                agent.reset_critic()\n", ""),
     "reset_keeps_critic_optimiser": (
         "the critic optimiser survives the reset",
         "        self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)",
         "        self.critic_opt = getattr(self, 'critic_opt', None) or adam(self.critic.parameters(), "
-        "self.args.critic_lr)"),
+        "self.args.critic_lr)",
+    ),
     "reset_actor_too": (
         "the actor is reset with the critic",
         "        self.critic_target.requires_grad_(False)\n",
         "        self.critic_target.requires_grad_(False)\n        if hasattr(self, 'actor_opt'):\n"
-        "            self.actor.apply(orthogonal_init)\n"),
+        "            self.actor.apply(orthogonal_init)\n",
+    ),
     "reset_alpha_too": (
         "the temperature is reset with the critic",
         "        self.critic_target.requires_grad_(False)\n",
         "        self.critic_target.requires_grad_(False)\n        if hasattr(self, 'log_alpha'):\n"
-        "            self.log_alpha.data.fill_(math.log(self.args.init_temperature) + 1)\n"),
+        "            self.log_alpha.data.fill_(math.log(self.args.init_temperature) + 1)\n",
+    ),
     "reset_update_short": (
         "one reset update too few",
-        "for i in range(args.reset_update):", "for i in range(args.reset_update - 1):"),
-    "no_reset_updates": (
-        "no reset updates",
-        "for i in range(args.reset_update):", "for i in range(0):"),
+        "for i in range(args.reset_update):",
+        "for i in range(args.reset_update - 1):",
+    ),
+    "no_reset_updates": ("no reset updates", "for i in range(args.reset_update):", "for i in range(0):"),
     "seed_steps_one_more": (
         "one more random step",
-        "if p.step < args.num_seed_steps:", "if p.step <= args.num_seed_steps:"),
+        "if progress.step < args.num_seed_steps:",
+        "if progress.step <= args.num_seed_steps:",
+    ),
     "pretrain_from_seed_step": (
         "pre-training starts at num_seed_steps instead of after it",
-        "elif p.step > args.num_seed_steps:", "elif p.step >= args.num_seed_steps:"),
+        "if args.num_seed_steps < progress.step < unsup_end:",
+        "if args.num_seed_steps <= progress.step < unsup_end:",
+    ),
     "pretrain_extrinsic": (
         "pre-training on the buffer's reward instead of the intrinsic one",
         "metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)",
-        "metrics = agent.update(obs, act, reward, next_obs, not_done, update_target)"),
+        "metrics = agent.update(obs, act, reward, next_obs, not_done, update_target)",
+    ),
     "first_session_late": (
         "the first session one step late",
-        "first_session = args.num_seed_steps + args.num_unsup_steps",
-        "first_session = args.num_seed_steps + args.num_unsup_steps + 1"),
+        "unsup_end = args.num_seed_steps + args.num_unsup_steps",
+        "unsup_end = args.num_seed_steps + args.num_unsup_steps + 1",
+    ),
     "first_session_selected": (
         "the first session uses the variant's selector",
-        "queries = sample_uniform(pool, n, args, rngs[\"queries\"])",
-        "queries = select_queries(pool, reward_model, prefs, n, args, rngs[\"queries\"])"),
+        "queries = sample_uniform(pool, n, args, rng) if first else "
+        "select_queries(pool, reward_model, prefs, n, args, rng)",
+        "queries = select_queries(pool, reward_model, prefs, n, args, rng)",
+    ),
     "interact_not_reset": (
-        "the interaction counter is not reset after a later session",
-        "                p.interact_count = 0\n", ""),
+        "the interaction counter is not reset after a session",
+        "                progress.interact_count = 0\n",
+        "",
+    ),
     "budget_not_clipped": (
         "the last session asks more than the budget left",
-        "min(args.reward_batch, args.max_feedback - p.total_feedback)", "args.reward_batch"),
+        "min(args.reward_batch, args.max_feedback - progress.total_feedback)",
+        "args.reward_batch",
+    ),
     "no_update_at_session_step": (
         "no SAC update at a later session's step",
-        "            batch = buffer.sample(args.batch_size, rngs[\"replay\"])\n            out = agent.update(*batch, "
-        "update_target=p.step",
-        "            if p.interact_count:\n                batch = buffer.sample(args.batch_size, rngs[\"replay\"])\n"
-        "                out = agent.update(*batch, update_target=p.step"),
+        "            else:\n                # update the agent: SAC on the learned reward r_hat\n",
+        "            elif progress.interact_count:\n"
+        "                # update the agent: SAC on the learned reward r_hat\n",
+    ),
     "eval_not_at_end": (
         "no evaluation at the end",
-        "    if p.last_eval_step != p.step:\n        run_eval()", "    if False:\n        run_eval()"),
+        "    if progress.last_eval_step != progress.step:\n",
+        "    if False:\n",
+    ),
     "reward_training_skipped": (
         "the reward model is not trained at a session",
-        "accuracy, epochs = train_reward(reward_model, prefs, args, rngs[\"queries\"])",
-        "accuracy, epochs = float('nan'), 0"),
+        "accuracy, epochs = train_reward(reward_model, prefs, args, rng)",
+        "accuracy, epochs = float('nan'), 0",
+    ),
 }
 
 
@@ -149,16 +181,37 @@ def main() -> int:
         for name in names:
             path.write_text(mutated[name])
             env = dict(os.environ, CLEANPEBBLE_TIMELINE_SCRIPT=str(path))
-            proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-                                   "tests/test_timeline.py", "-k", "pebble_uniform"], cwd=ROOT, env=env,
-                                  capture_output=True, text=True)
+            proc = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "pytest",
+                    "-q",
+                    "-x",
+                    "-p",
+                    "no:cacheprovider",
+                    "tests/test_timeline.py",
+                    "-k",
+                    "pebble_uniform",
+                ],
+                cwd=ROOT,
+                env=env,
+                capture_output=True,
+                text=True,
+            )
             killed = proc.returncode != 0
             failed = [line.split(" - ")[0] for line in proc.stdout.splitlines() if line.startswith("FAILED")]
-            print(f"{'killed ' if killed else 'SURVIVED'} {name:38s} {MUTANTS[name][0]}"
-                  + (f"  [{', '.join(f.split('::')[-1] for f in failed)}]" if failed else ""), flush=True)
+            print(
+                f"{'killed ' if killed else 'SURVIVED'} {name:38s} {MUTANTS[name][0]}"
+                + (f"  [{', '.join(f.split('::')[-1] for f in failed)}]" if failed else ""),
+                flush=True,
+            )
             if not killed:
                 survivors.append(name)
-    print(f"{len(names) - len(survivors)} of {len(names)} mutants killed" + (f"; survived: {survivors}" if survivors else ""))
+    print(
+        f"{len(names) - len(survivors)} of {len(names)} mutants killed"
+        + (f"; survived: {survivors}" if survivors else "")
+    )
     return 1 if survivors else 0
 
 

@@ -10,6 +10,7 @@ Flags after `--` go to every run. `list` prints one line per cell: its log file,
 `--skip-done` leaves out cells whose run directory holds DONE. scripts/run_seeds.sh runs these lines.
 `slurm` writes an sbatch array script with one task per cell (docs/sweeps.md).
 """
+
 import argparse
 import shlex
 import sys
@@ -23,7 +24,16 @@ from common.rundir import DONE, run_dir_for  # noqa: E402
 
 EXIT_PREEMPTED = 75  # common.checkpoint.EXIT_PREEMPTED (not imported: that module imports torch)
 SAC = "sac_true_reward"
-KNOWN = {"uniform", "minmax_kmeans", "fixed_centroids", "extreme_disagreement", "disagreement", "entropy", "kcenter", SAC}
+KNOWN = {
+    "uniform",
+    "minmax_kmeans",
+    "fixed_centroids",
+    "extreme_disagreement",
+    "disagreement",
+    "entropy",
+    "kcenter",
+    SAC,
+}
 
 
 class Cell(NamedTuple):
@@ -37,7 +47,7 @@ def cells(envs, variants, budgets, seeds) -> list:
     out = []
     for env in envs:
         for variant in variants:
-            for budget in ([0] if variant == SAC else budgets):
+            for budget in [0] if variant == SAC else budgets:
                 out += [Cell(env, variant, budget, seed) for seed in seeds]
     return out
 
@@ -121,22 +131,39 @@ def slurm_script(cell_list, opts, extra) -> str:
     logs = ROOT / opts.output_dir / "logs"  # the runs' output dir is relative to the repo (the script cd's there)
     logs.mkdir(parents=True, exist_ok=True)  # Slurm opens --output before the script runs: the folder must exist
     n = opts.jobs_per_gpu
-    groups = [cell_list[i:i + n] for i in range(0, len(cell_list), n)]
-    lines = "\n".join("  \"" + " ".join(f"{c.env},{script(c)},{c.budget},{c.seed}" for c in group) + f"\"  # {i}"
-                      for i, group in enumerate(groups))
-    extra_sbatch = "\n".join(f"#SBATCH {x}" for x in opts.sbatch) + ("\n#SBATCH --gpus=%d" % opts.gpus if opts.gpus else "")
-    return SLURM.format(invocation=" ".join(shlex.quote(a) for a in sys.argv), name=opts.job_name,
-                        last=len(groups) - 1, throttle=f"%{opts.max_parallel}" if opts.max_parallel else "",
-                        signal_seconds=opts.signal_seconds, time=opts.time, cpus=opts.cpus, task_cpus=opts.cpus * n,
-                        per_task=n, mem=opts.mem, output_dir=shlex.quote(opts.output_dir), logs=shlex.quote(str(logs)),
-                        extra_sbatch=extra_sbatch, groups=lines, root=shlex.quote(str(ROOT)),
-                        extra=" ".join(shlex.quote(a) for a in extra), preempted=EXIT_PREEMPTED)
+    groups = [cell_list[i : i + n] for i in range(0, len(cell_list), n)]
+    lines = "\n".join(
+        '  "' + " ".join(f"{c.env},{script(c)},{c.budget},{c.seed}" for c in group) + f'"  # {i}'
+        for i, group in enumerate(groups)
+    )
+    extra_sbatch = "\n".join(f"#SBATCH {x}" for x in opts.sbatch) + (
+        "\n#SBATCH --gpus=%d" % opts.gpus if opts.gpus else ""
+    )
+    return SLURM.format(
+        invocation=" ".join(shlex.quote(a) for a in sys.argv),
+        name=opts.job_name,
+        last=len(groups) - 1,
+        throttle=f"%{opts.max_parallel}" if opts.max_parallel else "",
+        signal_seconds=opts.signal_seconds,
+        time=opts.time,
+        cpus=opts.cpus,
+        task_cpus=opts.cpus * n,
+        per_task=n,
+        mem=opts.mem,
+        output_dir=shlex.quote(opts.output_dir),
+        logs=shlex.quote(str(logs)),
+        extra_sbatch=extra_sbatch,
+        groups=lines,
+        root=shlex.quote(str(ROOT)),
+        extra=" ".join(shlex.quote(a) for a in extra),
+        preempted=EXIT_PREEMPTED,
+    )
 
 
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("mode", choices=["list", "slurm"])
     p.add_argument("--envs", nargs="+", default=["walker_walk"])
@@ -151,8 +178,12 @@ def main(argv=None):
     p.add_argument("--mem", default="8G")
     p.add_argument("--gpus", type=int, default=0)
     p.add_argument("--max-parallel", type=int, default=0, help="slurm: at most this many tasks at once")
-    p.add_argument("--jobs-per-gpu", type=int, default=1,
-                   help="slurm: runs per array task, side by side on its GPU (--cpus each; --mem is the task's)")
+    p.add_argument(
+        "--jobs-per-gpu",
+        type=int,
+        default=1,
+        help="slurm: runs per array task, side by side on its GPU (--cpus each; --mem is the task's)",
+    )
     p.add_argument("--job-name", default="cleanpebble")
     p.add_argument("--sbatch", action="append", default=[], help="slurm: extra #SBATCH line, e.g. --partition=gpu")
     opts = p.parse_args(argv)

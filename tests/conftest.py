@@ -10,14 +10,17 @@ sys.path.insert(0, str(ROOT))
 
 # The documented small flag set (README, 'Quick check'): seed steps, pre-training, three feedback sessions
 # (steps 1500, 2000, 2500) and evaluations at 1000, 2000, 3000, in well under a minute on 2 CPU cores.
-SMALL_FLAGS = ("--num-seed-steps 500 --num-unsup-steps 1000 --num-train-steps 3000 --num-interact 500 "
-               "--max-feedback 30 --reward-batch 10 --hidden-dim 64 --batch-size 64 --reset-update 10 "
-               "--reward-update 20 --eval-frequency 1000 --num-eval-episodes 1").split()
+SMALL_FLAGS = (
+    "--num-seed-steps 500 --num-unsup-steps 1000 --num-train-steps 3000 --num-interact 500 "
+    "--max-feedback 30 --reward-batch 10 --hidden-dim 64 --batch-size 64 --reset-update 10 "
+    "--reward-update 20 --eval-frequency 1000 --num-eval-episodes 1"
+).split()
 
 
 def run_script(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, str(ROOT / script), *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / script), *args], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
@@ -35,8 +38,17 @@ def small_runs(tmp_path_factory) -> list:
     for i in range(2):
         out = tmp_path_factory.mktemp(f"small{i}")
         progress = ["--progress-every", "0"] if i == 0 else []  # not part of the run's identity: same run either way
-        proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, *progress,
-                          "--output-dir", str(out))
+        proc = run_script(
+            "pebble_uniform.py",
+            "--env",
+            "walker_walk",
+            "--seed",
+            "7",
+            *SMALL_FLAGS,
+            *progress,
+            "--output-dir",
+            str(out),
+        )
         (out / "stdout.txt").write_text(proc.stdout)
         dirs.append(out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7")
     return dirs

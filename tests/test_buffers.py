@@ -10,8 +10,13 @@ CPU = torch.device("cpu")
 def filled_buffer(capacity, n, rng):
     buf = pu.ReplayBuffer(capacity, 3, 2, CPU)
     for i in range(n):
-        buf.add(rng.normal(size=3).astype(np.float32), rng.uniform(-1, 1, 2).astype(np.float32), float(i),
-                rng.normal(size=3).astype(np.float32), 1.0)
+        buf.add(
+            rng.normal(size=3).astype(np.float32),
+            rng.uniform(-1, 1, 2).astype(np.float32),
+            float(i),
+            rng.normal(size=3).astype(np.float32),
+            1.0,
+        )
     return buf
 
 
@@ -22,8 +27,8 @@ def test_relabel_overwrites_every_stored_reward_also_after_wrapping(capacity, n)
     assert buf.size == min(capacity, n) and buf.idx == n % capacity
     model = pu.RewardEnsemble(5, pu.resolve(pu.Args()), CPU)
     buf.relabel(model, chunk=3)
-    expected = model.predict(torch.cat([buf.obs[:buf.size], buf.act[:buf.size]], -1))
-    assert torch.allclose(buf.reward[:buf.size, 0], expected, atol=1e-6)
+    expected = model.predict(torch.cat([buf.obs[: buf.size], buf.act[: buf.size]], -1))
+    assert torch.allclose(buf.reward[: buf.size, 0], expected, atol=1e-6)
 
 
 def test_replay_sample_is_uniform_over_stored_transitions():
@@ -96,9 +101,12 @@ def test_a_checkpoint_grows_with_the_steps_taken_not_the_capacity(tmp_path):
     prefs = pu.PreferenceBuffer(1000, 50, 5, CPU)
     prefs.add(np.ones((3, 50, 5), np.float32), np.zeros((3, 50, 5), np.float32), np.array([0, 1, 0]))
     pools = [make_pool(1, horizon=100), make_pool(100, horizon=100)]
-    sizes = [checkpoint_bytes(tmp_path, f"{i}", dict(buffer=b.state_dict(), prefs=prefs.state_dict(),
-                                                       pool=pools[0].state_dict()))
-             for i, b in enumerate((small, large))]
+    sizes = [
+        checkpoint_bytes(
+            tmp_path, f"{i}", dict(buffer=b.state_dict(), prefs=prefs.state_dict(), pool=pools[0].state_dict())
+        )
+        for i, b in enumerate((small, large))
+    ]
     assert sizes[1] == sizes[0] < 40_000  # 40 transitions, 3 pairs and two pool slots: kilobytes, whatever the capacity
     full_pool = checkpoint_bytes(tmp_path, "full", dict(pool=pools[1].state_dict()))
     assert full_pool > 30 * checkpoint_bytes(tmp_path, "one", dict(pool=pools[0].state_dict()))

@@ -1,4 +1,5 @@
 """Flags, presets, bad input (one-line error before training, nothing written), run-directory safety."""
+
 import importlib
 
 import pytest
@@ -26,8 +27,9 @@ def test_every_bpref_flag_parses():
     assert args.output_dir == "elsewhere" and not args.bpref_quirks
 
 
-@pytest.mark.parametrize("env,lr,steps,interact", [("walker_walk", 5e-4, 500_000, 20_000),
-                                                   ("quadruped_walk", 1e-4, 1_000_000, 30_000)])
+@pytest.mark.parametrize(
+    "env,lr,steps,interact", [("walker_walk", 5e-4, 500_000, 20_000), ("quadruped_walk", 1e-4, 1_000_000, 30_000)]
+)
 def test_presets_follow_the_dissertation_commands(env, lr, steps, interact):
     a = parse("--env", env)
     assert (a.actor_lr, a.critic_lr, a.num_train_steps, a.num_interact) == (lr, lr, steps, interact)
@@ -46,14 +48,38 @@ def test_given_flags_win_over_presets_and_the_budget_leaves_sessions_of_100():
 def test_preset_small_is_the_cpu_scale_and_given_flags_still_win(script):
     mod = importlib.import_module(script)
     a = mod.resolve(tyro.cli(mod.Args, args=["--preset", "small"]))
-    assert (a.hidden_dim, a.hidden_depth, a.batch_size, a.num_train_steps, a.replay_buffer_capacity) == \
-        (256, 2, 256, 60_000, 60_000)
+    assert (a.hidden_dim, a.hidden_depth, a.batch_size, a.num_train_steps, a.replay_buffer_capacity) == (
+        256,
+        2,
+        256,
+        60_000,
+        60_000,
+    )
     assert (a.num_seed_steps, a.num_unsup_steps, a.eval_frequency, a.num_eval_episodes) == (1000, 9000, 10_000, 10)
     assert (a.actor_lr, a.critic_lr) == (5e-4, 5e-4)  # walker_walk's own learning rates
-    given = mod.resolve(tyro.cli(mod.Args, args=["--preset", "small", "--batch-size", "1024", "--hidden-dim", "64",
-                                                   "--num-train-steps", "80000", "--env", "cheetah_run"]))
-    assert (given.batch_size, given.hidden_dim, given.num_train_steps, given.replay_buffer_capacity) == \
-        (1024, 64, 80_000, 80_000)
+    given = mod.resolve(
+        tyro.cli(
+            mod.Args,
+            args=[
+                "--preset",
+                "small",
+                "--batch-size",
+                "1024",
+                "--hidden-dim",
+                "64",
+                "--num-train-steps",
+                "80000",
+                "--env",
+                "cheetah_run",
+            ],
+        )
+    )
+    assert (given.batch_size, given.hidden_dim, given.num_train_steps, given.replay_buffer_capacity) == (
+        1024,
+        64,
+        80_000,
+        80_000,
+    )
     assert given.actor_lr == 1e-4 and given.num_unsup_steps == 9000  # other tasks: yaml rates, small's schedule
     paper = mod.resolve(tyro.cli(mod.Args, args=[]))
     assert (paper.preset, paper.hidden_dim, paper.batch_size, paper.num_train_steps) == ("paper", 1024, 1024, 500_000)
@@ -68,34 +94,52 @@ def test_preset_small_holds_nine_sessions_of_20():
 
 def test_help_names_the_small_value_of_each_flag():
     text = " ".join(run_script("pebble_uniform.py", "--help").stdout.replace("│", " ").split())
-    expected = {"--batch-size": "1024; --preset small: 256", "--hidden-dim": "1024; --preset small: 256",
-                "--num-interact": "walker_walk 20000, quadruped_walk 30000, other tasks 5000; --preset small: 6000",
-                "--replay-buffer-capacity": "num_train_steps"}
+    expected = {
+        "--batch-size": "1024; --preset small: 256",
+        "--hidden-dim": "1024; --preset small: 256",
+        "--num-interact": "walker_walk 20000, quadruped_walk 30000, other tasks 5000; --preset small: 6000",
+        "--replay-buffer-capacity": "num_train_steps",
+    }
     for flag, value in expected.items():
         start = text.index(f"{flag} INT")
-        default = text[text.index("(default:", start):text.index(")", text.index("(default:", start))]
+        default = text[text.index("(default:", start) : text.index(")", text.index("(default:", start))]
         assert default == f"(default: {value}", default
 
 
 def test_other_envs_take_bpref_yaml_defaults():
     a = parse("--env", "cheetah_run")
-    assert (a.num_unsup_steps, a.num_interact, a.max_feedback, a.reward_update, a.num_train_steps) == \
-        (5000, 5000, 1400, 200, 1_000_000)
+    assert (a.num_unsup_steps, a.num_interact, a.max_feedback, a.reward_update, a.num_train_steps) == (
+        5000,
+        5000,
+        1400,
+        200,
+        1_000_000,
+    )
     assert a.reward_batch == 140
 
 
-@pytest.mark.parametrize("argv,steps,queries", [
-    # the dissertation's protocol (sessions of 100), spec 2.4's table (BPref's scripts: budget / 10), the yaml
-    # defaults' clipped last session, and a budget that runs out of steps
-    (["--env", "walker_walk", "--max-feedback", "500"], range(10_000, 90_001, 20_000), [100] * 5),
-    (["--env", "quadruped_walk", "--max-feedback", "500"], range(10_000, 130_001, 30_000), [100] * 5),
-    (["--env", "quadruped_walk"], range(10_000, 280_001, 30_000), [100] * 10),
-    (["--env", "walker_walk", "--max-feedback", "500", "--reward-batch", "50"], range(10_000, 190_001, 20_000), [50] * 10),
-    (["--env", "quadruped_walk", "--max-feedback", "2000", "--reward-batch", "200"], range(10_000, 280_001, 30_000),
-     [200] * 10),
-    (["--env", "cheetah_run", "--reward-batch", "128"], range(6000, 56_001, 5000), [128] * 10 + [120]),
-    (["--env", "walker_walk", "--num-train-steps", "50001"], [10_000, 30_000, 50_000], [100] * 3),
-])
+@pytest.mark.parametrize(
+    "argv,steps,queries",
+    [
+        # the dissertation's protocol (sessions of 100), spec 2.4's table (BPref's scripts: budget / 10), the yaml
+        # defaults' clipped last session, and a budget that runs out of steps
+        (["--env", "walker_walk", "--max-feedback", "500"], range(10_000, 90_001, 20_000), [100] * 5),
+        (["--env", "quadruped_walk", "--max-feedback", "500"], range(10_000, 130_001, 30_000), [100] * 5),
+        (["--env", "quadruped_walk"], range(10_000, 280_001, 30_000), [100] * 10),
+        (
+            ["--env", "walker_walk", "--max-feedback", "500", "--reward-batch", "50"],
+            range(10_000, 190_001, 20_000),
+            [50] * 10,
+        ),
+        (
+            ["--env", "quadruped_walk", "--max-feedback", "2000", "--reward-batch", "200"],
+            range(10_000, 280_001, 30_000),
+            [200] * 10,
+        ),
+        (["--env", "cheetah_run", "--reward-batch", "128"], range(6000, 56_001, 5000), [128] * 10 + [120]),
+        (["--env", "walker_walk", "--num-train-steps", "50001"], [10_000, 30_000, 50_000], [100] * 3),
+    ],
+)
 def test_the_session_schedule(argv, steps, queries):
     assert pu.session_schedule(parse(*argv)) == list(zip(steps, queries))
 
@@ -187,5 +231,7 @@ def test_readme_documents_the_small_flag_set_the_tests_use():
 
 def test_a_budget_the_steps_cannot_spend_is_announced(tmp_path):
     proc = run_script("pebble_uniform.py", *SMALL_FLAGS, "--num-train-steps", "2100", "--output-dir", str(tmp_path))
-    assert ("warning: only 2 feedback sessions fit before --num-train-steps 2100: 20 of the 30 queries of "
-            "--max-feedback will be asked") in proc.stderr
+    assert (
+        "warning: only 2 feedback sessions fit before --num-train-steps 2100: 20 of the 30 queries of "
+        "--max-feedback will be asked"
+    ) in proc.stderr

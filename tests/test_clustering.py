@@ -1,4 +1,5 @@
 """The hand-written NumPy clustering core of the clustering variants, against scikit-learn and by hand."""
+
 import importlib
 
 import numpy as np
@@ -146,8 +147,10 @@ def test_distance_selection_takes_the_points_closest_to_the_centre(core):
     assert sorted(picks.tolist()) == [2, 3]
 
 
-@pytest.mark.parametrize("sizes,n,want", [([5, 5], 5, [3, 2]), ([1, 9], 6, [1, 5]), ([0, 4, 4], 3, [0, 2, 1]),
-                                          ([2, 2, 7], 11, [2, 2, 7]), ([3], 2, [2])])
+@pytest.mark.parametrize(
+    "sizes,n,want",
+    [([5, 5], 5, [3, 2]), ([1, 9], 6, [1, 5]), ([0, 4, 4], 3, [0, 2, 1]), ([2, 2, 7], 11, [2, 2, 7]), ([3], 2, [2])],
+)
 def test_split_budget(core, sizes, n, want):
     assert core.split_budget(np.array(sizes), n).tolist() == want
 
@@ -189,20 +192,40 @@ def test_non_finite_candidates_are_a_clear_error(core):
 
 
 @settings(max_examples=60, deadline=None)
-@given(n=st.integers(1, 25), extra=st.integers(0, 40), d=st.integers(1, 40), k=st.integers(1, 5),
-       attempts=st.integers(1, 4), init=st.sampled_from(["random", "kmeans++", "minmax"]),
-       select=st.sampled_from(["random", "distance", "minmax"]), distance=st.sampled_from(["euclidean", "manhattan", "cosine"]),
-       score=st.sampled_from(["silhouette", "davies-bouldin", "calinski-harabasz", "combined"]),
-       per_attempt=st.sampled_from(["fixed", "random"]), max_iter=st.sampled_from([0, 1, 1000]),
-       duplicates=st.booleans(), seed=st.integers(0, 2**32 - 1))
-def test_property_every_option_gives_exactly_n_distinct_picks(n, extra, d, k, attempts, init, select, distance, score,
-                                                              per_attempt, max_iter, duplicates, seed):
+@given(
+    n=st.integers(1, 25),
+    extra=st.integers(0, 40),
+    d=st.integers(1, 40),
+    k=st.integers(1, 5),
+    attempts=st.integers(1, 4),
+    init=st.sampled_from(["random", "kmeans++", "minmax"]),
+    select=st.sampled_from(["random", "distance", "minmax"]),
+    distance=st.sampled_from(["euclidean", "manhattan", "cosine"]),
+    score=st.sampled_from(["silhouette", "davies-bouldin", "calinski-harabasz", "combined"]),
+    per_attempt=st.sampled_from(["fixed", "random"]),
+    max_iter=st.sampled_from([0, 1, 1000]),
+    duplicates=st.booleans(),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_property_every_option_gives_exactly_n_distinct_picks(
+    n, extra, d, k, attempts, init, select, distance, score, per_attempt, max_iter, duplicates, seed
+):
     core = importlib.import_module("pebble_minmax_kmeans")
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(n + extra, d))
     if duplicates:
-        x[len(x) // 2:] = x[0]
-    args = core.resolve(core.Args(n_clusters=k, attempts=attempts, init=init, select=select, distance=distance,
-                                  score=score, init_per_attempt=per_attempt, max_iter=max_iter))
+        x[len(x) // 2 :] = x[0]
+    args = core.resolve(
+        core.Args(
+            n_clusters=k,
+            attempts=attempts,
+            init=init,
+            select=select,
+            distance=distance,
+            score=score,
+            init_per_attempt=per_attempt,
+            max_iter=max_iter,
+        )
+    )
     picks = core.cluster_select(x, n, args, rng)
     assert len(picks) == n and len(np.unique(picks)) == n

@@ -1,4 +1,5 @@
 """What a person watching a run sees: progress lines off a terminal, a steady per-phase ETA, session and eval lines."""
+
 import math
 import re
 
@@ -51,8 +52,14 @@ def test_progress_lines_off_a_terminal_every_few_seconds(fake_time, capsys):
     assert console.bar.disable  # pytest's stdout is no terminal
     run(console, fake_time, 2000, 5.0, 0)  # 400 s
     lines = capsys.readouterr().out.splitlines()
-    assert 6 <= len(lines) <= 7 and all(re.fullmatch(r"step \d+/500000 (seed|pretrain) (-|[\d.]+) steps/s "
-                                                     r"eta=(-|\d+:\d\d:\d\d) eval=- feedback=0/100", x) for x in lines)
+    assert 6 <= len(lines) <= 7 and all(
+        re.fullmatch(
+            r"step \d+/500000 (seed|pretrain) (-|[\d.]+) steps/s "
+            r"eta=(-|\d+:\d\d:\d\d) eval=- feedback=0/100",
+            x,
+        )
+        for x in lines
+    )
     assert console.status(2000, 123.45, 30).endswith("eval=123.5 feedback=30/100")
     assert "feedback" not in Console(PHASES, 0, every=60, max_feedback=0).status(5, 1.0, 0)
 
@@ -65,6 +72,12 @@ def test_a_run_off_a_terminal_shows_its_progress_sessions_and_evaluations(small_
     first_eval = out.index("eval at step 1000:")
     assert "eval=-" in out[:first_eval] and "nan" not in out
     assert re.findall(r"^session (\d) at step (\d+): 10 queries, 10 labelled, feedback (\d+)/30", out, re.M) == [
-        ("1", "1500", "10"), ("2", "2000", "20"), ("3", "2500", "30")]
+        ("1", "1500", "10"),
+        ("2", "2000", "20"),
+        ("3", "2500", "30"),
+    ]
     assert re.findall(r"^eval at step (\d+): return [\d.]+ \+- [\d.]+ over 1 episodes$", out, re.M) == [
-        "1000", "2000", "3000"]
+        "1000",
+        "2000",
+        "3000",
+    ]

@@ -1,4 +1,5 @@
 """The README stays a few screens and every page it moved to docs/ is reachable; no link points nowhere."""
+
 import re
 
 import pytest

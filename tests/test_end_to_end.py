@@ -1,4 +1,5 @@
 """The whole pipeline on the small flag set: files, columns, feedback schedule, determinism."""
+
 import json
 
 import pytest
@@ -6,11 +7,28 @@ import torch
 
 from conftest import SMALL_FLAGS, read_csv, run_script
 
-BPREF_TRAIN_COLUMNS = {"actor_entropy", "actor_loss", "actor_target_entropy", "alpha_loss", "alpha_value", "batch_reward",
-                       "critic_entropy", "critic_entropy_max", "critic_entropy_min", "critic_loss",
-                       "critic_norm_entropy", "critic_norm_entropy_max", "critic_norm_entropy_min", "duration",
-                       "episode", "episode_reward", "labeled_feedback", "step", "total_feedback",
-                       "true_episode_reward"}
+BPREF_TRAIN_COLUMNS = {
+    "actor_entropy",
+    "actor_loss",
+    "actor_target_entropy",
+    "alpha_loss",
+    "alpha_value",
+    "batch_reward",
+    "critic_entropy",
+    "critic_entropy_max",
+    "critic_entropy_min",
+    "critic_loss",
+    "critic_norm_entropy",
+    "critic_norm_entropy_max",
+    "critic_norm_entropy_min",
+    "duration",
+    "episode",
+    "episode_reward",
+    "labeled_feedback",
+    "step",
+    "total_feedback",
+    "true_episode_reward",
+}
 TIMING = {"duration", "sps", "wall_time", "select_time", "train_time", "relabel_time"}
 
 
@@ -55,15 +73,36 @@ def test_same_seed_and_flags_give_identical_logs_and_weights(small_runs):
 
 def test_every_option_path_runs_on_quadruped(tmp_path):
     """Noisy teacher of every kind, diverse ensemble, corrected quirks and bf16 on the 78-dim quadruped."""
-    run_script("pebble_uniform.py", "--env", "quadruped_walk", *SMALL_FLAGS, "--output-dir", str(tmp_path),
-               "--ensemble", "diverse", "--no-bpref-quirks", "--precision", "bf16", "--teacher-beta", "1",
-               "--teacher-gamma", "0.9", "--teacher-eps-mistake", "0.1", "--teacher-eps-skip", "0.7",
-               "--teacher-eps-equal", "0.2", "--tag", "noisy")
+    run_script(
+        "pebble_uniform.py",
+        "--env",
+        "quadruped_walk",
+        *SMALL_FLAGS,
+        "--output-dir",
+        str(tmp_path),
+        "--ensemble",
+        "diverse",
+        "--no-bpref-quirks",
+        "--precision",
+        "bf16",
+        "--teacher-beta",
+        "1",
+        "--teacher-gamma",
+        "0.9",
+        "--teacher-eps-mistake",
+        "0.1",
+        "--teacher-eps-skip",
+        "0.7",
+        "--teacher-eps-equal",
+        "0.2",
+        "--tag",
+        "noisy",
+    )
     run = tmp_path / "quadruped_walk" / "pebble_uniform_noisy" / "feedback30" / "seed1"
     sessions = read_csv(run / "sessions.csv")
     queries, labeled = [int(r["queries"]) for r in sessions], [int(r["labeled"]) for r in sessions]
-    assert queries == [10, 10, 10] and all(0 <= l <= q for l, q in zip(labeled, queries))
-    assert [int(r["labeled_feedback"]) for r in sessions] == [sum(labeled[:i + 1]) for i in range(3)]
+    assert queries == [10, 10, 10] and all(0 <= n <= q for n, q in zip(labeled, queries))
+    assert [int(r["labeled_feedback"]) for r in sessions] == [sum(labeled[: i + 1]) for i in range(3)]
     assert all(float(r["thres_skip"]) > 0 and float(r["thres_equal"]) > 0 for r in sessions)
     done = json.loads((run / "DONE").read_text())
     assert done["total_feedback"] == 30 and done["labeled_feedback"] == sum(labeled)
@@ -73,7 +112,7 @@ def test_sac_true_reward_runs_on_the_same_schedule(tmp_path, small_runs):
     flags = [f for f in SMALL_FLAGS]
     for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):  # no feedback flags
         i = flags.index(flag)
-        del flags[i:i + 2]
+        del flags[i : i + 2]
     run_script("sac_true_reward.py", "--env", "walker_walk", "--seed", "7", *flags, "--output-dir", str(tmp_path))
     run = tmp_path / "walker_walk" / "sac_true_reward" / "feedback0" / "seed7"
     assert {p.name for p in run.iterdir()} == {p.name for p in small_runs[0].iterdir()} - {"sessions.csv"}

@@ -15,7 +15,9 @@ def test_dimensions_and_episode_length(name, obs_dim, act_dim):
 def test_observation_is_flattened_in_dict_order():
     env = DMCEnv("walker_walk", seed=3)
     ts = env._env.reset()
-    manual = np.concatenate([np.asarray(ts.observation[k], np.float32).ravel() for k in ("orientations", "height", "velocity")])
+    manual = np.concatenate(
+        [np.asarray(ts.observation[k], np.float32).ravel() for k in ("orientations", "height", "velocity")]
+    )
     assert np.array_equal(DMCEnv._flat(ts.observation), manual)
 
 

@@ -7,6 +7,7 @@ every label flipped (--teacher-eps-mistake 1), which must fail the same bar, so 
 learning from not learning. `CLEANPEBBLE_LEARNING_SCRIPT=path/to/copy.py` runs another file in place of the
 script (docs/testing.md: the sign of the reward SAC sees, flipped in a copy, fails this test).
 """
+
 import csv
 import os
 import subprocess
@@ -19,10 +20,12 @@ from common.env import random_policy_returns
 from conftest import ROOT
 
 SEED = 2
-FLAGS = ("--env cheetah_run --num-seed-steps 1000 --num-unsup-steps 0 --num-train-steps 10000 --num-interact 1000 "
-         "--max-feedback 180 --reward-batch 20 --reward-update 50 --hidden-dim 128 --batch-size 128 "
-         "--actor-lr 1e-3 --critic-lr 1e-3 --critic-tau 0.01 --critic-target-update-frequency 1 "
-         "--eval-frequency 2000 --num-eval-episodes 2 --num-threads 1 --progress-every 0").split()
+FLAGS = (
+    "--env cheetah_run --num-seed-steps 1000 --num-unsup-steps 0 --num-train-steps 10000 --num-interact 1000 "
+    "--max-feedback 180 --reward-batch 20 --reward-update 50 --hidden-dim 128 --batch-size 128 "
+    "--actor-lr 1e-3 --critic-lr 1e-3 --critic-tau 0.01 --critic-target-update-frequency 1 "
+    "--eval-frequency 2000 --num-eval-episodes 2 --num-threads 1 --progress-every 0"
+).split()
 LAST_EVALS = 3  # the bar is on the mean of the last three evaluations (steps 6000, 8000, 10000)
 
 
@@ -36,25 +39,38 @@ def runs(tmp_path_factory):
     script = os.environ.get("CLEANPEBBLE_LEARNING_SCRIPT", str(ROOT / "pebble_uniform.py"))
     out = tmp_path_factory.mktemp("learning")
     arms = {"oracle": [], "flipped": ["--teacher-eps-mistake", "1", "--tag", "flipped"]}
-    procs = {name: subprocess.Popen([sys.executable, script, "--seed", str(SEED), *FLAGS, "--output-dir", str(out),
-                                     *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                    env={**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
-             for name, extra in arms.items()}
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, script, "--seed", str(SEED), *FLAGS, "--output-dir", str(out), *extra],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+        )
+        for name, extra in arms.items()
+    }
     logs = {name: p.communicate()[0] for name, p in procs.items()}
     for name, p in procs.items():
         assert p.returncode == 0, f"{name} run failed:\n{logs[name][-3000:]}"
     base = out / "cheetah_run"
-    dirs = {"oracle": base / "pebble_uniform" / "feedback180" / f"seed{SEED}",
-            "flipped": base / "pebble_uniform_flipped" / "feedback180" / f"seed{SEED}"}
+    dirs = {
+        "oracle": base / "pebble_uniform" / "feedback180" / f"seed{SEED}",
+        "flipped": base / "pebble_uniform_flipped" / "feedback180" / f"seed{SEED}",
+    }
     if script != str(ROOT / "pebble_uniform.py"):  # a copy names its run directory after itself
         stem = os.path.splitext(os.path.basename(script))[0]
-        dirs = {k: base / d.parts[-3].replace("pebble_uniform", stem) / d.parts[-2] / d.parts[-1] for k, d in dirs.items()}
+        dirs = {
+            k: base / d.parts[-3].replace("pebble_uniform", stem) / d.parts[-2] / d.parts[-1] for k, d in dirs.items()
+        }
     results = {}
     for name, d in dirs.items():
         evals = rows(d / "eval.csv")
-        results[name] = dict(final=float(np.mean([float(r["episode_reward"]) for r in evals[-LAST_EVALS:]])),
-                             pearson=float(rows(d / "sessions.csv")[-1]["reward_pearson"]),
-                             steps=[int(r["step"]) for r in evals])
+        results[name] = dict(
+            final=float(np.mean([float(r["episode_reward"]) for r in evals[-LAST_EVALS:]])),
+            pearson=float(rows(d / "sessions.csv")[-1]["reward_pearson"]),
+            steps=[int(r["step"]) for r in evals],
+        )
     random_mean = float(np.mean(random_policy_returns("cheetah_run", [SEED], 2)))
     print(f"random policy {random_mean:.1f}, bar {bar(random_mean):.1f}, runs {results}")  # pytest -s shows it
     return results, random_mean

@@ -1,4 +1,5 @@
 """benchmarks/learning.py: its plan of runs, resuming, and the table it writes (on hand-made run directories)."""
+
 import json
 import sys
 
@@ -19,8 +20,13 @@ def test_the_default_plan_is_four_scripts_and_bf16_uniform_on_three_seeds_seed_b
     assert len(runs) == 15
     assert [r[0].seed for r in runs] == [1] * 5 + [2] * 5 + [3] * 5
     names = [r[1] for r in runs[:5]]
-    assert names == ["sac_true_reward", "pebble_uniform", "pebble_disagreement", "pebble_minmax_kmeans",
-                     "pebble_uniform_bf16"]
+    assert names == [
+        "sac_true_reward",
+        "pebble_uniform",
+        "pebble_disagreement",
+        "pebble_minmax_kmeans",
+        "pebble_uniform_bf16",
+    ]
     for cell, arm, command, run_dir, _ in runs:
         assert command[command.index("--preset") + 1] == "small" and "--num-threads" in command
         if cell.variant != "sac_true_reward":
@@ -32,24 +38,32 @@ def test_the_default_plan_is_four_scripts_and_bf16_uniform_on_three_seeds_seed_b
 
 def fake_run(run_dir, returns, pearson=None, wall=600.0):
     run_dir.mkdir(parents=True)
-    rows = ["step,episode,episode_reward,episode_reward_std,true_episode_reward,total_feedback,labeled_feedback,"
-            "wall_time"] + [f"{10000 * (i + 1)},{i},{r},0,{r},0,0,0" for i, r in enumerate(returns)]
+    rows = [
+        "step,episode,episode_reward,episode_reward_std,true_episode_reward,total_feedback,labeled_feedback,wall_time"
+    ] + [f"{10000 * (i + 1)},{i},{r},0,{r},0,0,0" for i, r in enumerate(returns)]
     (run_dir / "eval.csv").write_text("\n".join(rows) + "\n")
     if pearson is not None:
-        (run_dir / "sessions.csv").write_text(f"step,reward_pearson,reward_spearman\n10000,0.1,0.1\n58000,{pearson},"
-                                              f"{pearson / 2}\n")
+        (run_dir / "sessions.csv").write_text(
+            f"step,reward_pearson,reward_spearman\n10000,0.1,0.1\n58000,{pearson},{pearson / 2}\n"
+        )
     (run_dir / "DONE").write_text(json.dumps(dict(step=60000, wall_time=wall)))
 
 
 def test_the_table_reads_mid_and_end_returns_and_the_last_session(tmp_path):
-    opts = parse("--output-dir", str(tmp_path), "--variants", "sac_true_reward", "uniform", "--seeds", "1", "2",
-                 "--no-bf16")
+    opts = parse(
+        "--output-dir", str(tmp_path), "--variants", "sac_true_reward", "uniform", "--seeds", "1", "2", "--no-bf16"
+    )
     runs = learning.planned(opts)
-    values = {("sac_true_reward", 1): [100, 200, 300, 400, 500, 600], ("sac_true_reward", 2): [0, 0, 100, 0, 0, 200],
-              ("pebble_uniform", 1): [10, 20, 30, 40, 50, 60], ("pebble_uniform", 2): [1, 2, 3, 4, 5, 6]}
+    values = {
+        ("sac_true_reward", 1): [100, 200, 300, 400, 500, 600],
+        ("sac_true_reward", 2): [0, 0, 100, 0, 0, 200],
+        ("pebble_uniform", 1): [10, 20, 30, 40, 50, 60],
+        ("pebble_uniform", 2): [1, 2, 3, 4, 5, 6],
+    }
     for cell, name, _, run_dir, _ in runs:
-        fake_run(run_dir, values[name, cell.seed], None if name.startswith("sac") else 0.4 + cell.seed / 10,
-                 wall=1200.0)
+        fake_run(
+            run_dir, values[name, cell.seed], None if name.startswith("sac") else 0.4 + cell.seed / 10, wall=1200.0
+        )
     text = learning.table(runs, [30000, 60000], [30.0, 34.0], 100.0, "python benchmarks/learning.py")
     first_table = text.split("\n\n")[0].splitlines()
     lines = {line.split(" | ")[0].strip("| "): line for line in first_table}
@@ -61,8 +75,18 @@ def test_the_table_reads_mid_and_end_returns_and_the_last_session(tmp_path):
 
 
 def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, capsys):
-    argv = ["--output-dir", str(tmp_path / "runs"), "--variants", "uniform", "--seeds", "1", "2", "--no-bf16",
-            "--out", str(tmp_path / "out")]
+    argv = [
+        "--output-dir",
+        str(tmp_path / "runs"),
+        "--variants",
+        "uniform",
+        "--seeds",
+        "1",
+        "2",
+        "--no-bf16",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     runs = learning.planned(parse(*argv))
     fake_run(runs[0][3], [50, 60, 70, 80, 90, 100], 0.5)
     assert learning.main([*argv, "--dry-run"]) == 0

@@ -1,4 +1,5 @@
 """plots/compare.py: the plotted data, the table and the figures, against hand computations."""
+
 import csv
 import json
 import math
@@ -33,7 +34,9 @@ def runs_of(root):
 
 def test_mean_and_bands_are_the_hand_computed_values(tmp_path):
     for seed in (1, 2, 3):  # returns seed * (1, 2, 3, 4)
-        make_run(tmp_path, "walker_walk", "pebble_uniform", 100, seed, [0, 10, 20, 30], [seed * k for k in (1, 2, 3, 4)])
+        make_run(
+            tmp_path, "walker_walk", "pebble_uniform", 100, seed, [0, 10, 20, 30], [seed * k for k in (1, 2, 3, 4)]
+        )
     runs = runs_of(tmp_path)
     grid = compare.common_grid(runs, "step")
     np.testing.assert_array_equal(grid, [0, 10, 20, 30])
@@ -43,7 +46,12 @@ def test_mean_and_bands_are_the_hand_computed_values(tmp_path):
     c = compare.curve(runs, grid, "step", "sem")
     np.testing.assert_allclose(c.hi - c.mean, np.array([1, 2, 3, 4]) / math.sqrt(3))
     c = compare.curve(runs, grid, "step", "ci95")
-    assert np.all(c.lo <= c.mean) and np.all(c.mean <= c.hi) and np.all(c.lo >= [1, 2, 3, 4]) and np.all(c.hi <= [3, 6, 9, 12])
+    assert (
+        np.all(c.lo <= c.mean)
+        and np.all(c.mean <= c.hi)
+        and np.all(c.lo >= [1, 2, 3, 4])
+        and np.all(c.hi <= [3, 6, 9, 12])
+    )
     assert c.n.tolist() == [3, 3, 3, 3]
 
 
@@ -71,8 +79,16 @@ def test_mismatched_step_grids_are_interpolated_not_extrapolated(tmp_path):
 
 
 def test_feedback_axis_keeps_the_last_evaluation_at_each_label_count(tmp_path):
-    make_run(tmp_path, "walker_walk", "pebble_uniform", 20, 1, [0, 10, 20, 30, 40, 50], [1, 2, 3, 4, 5, 6],
-             feedback=[0, 10, 10, 20, 20, 20])
+    make_run(
+        tmp_path,
+        "walker_walk",
+        "pebble_uniform",
+        20,
+        1,
+        [0, 10, 20, 30, 40, 50],
+        [1, 2, 3, 4, 5, 6],
+        feedback=[0, 10, 10, 20, 20, 20],
+    )
     x, y = compare.points(runs_of(tmp_path)[0], "feedback")
     assert x.tolist() == [0, 10, 20] and y.tolist() == [1, 3, 6]
 
@@ -114,13 +130,24 @@ def pixels(png):
 def test_figures_are_written_readable_and_not_blank(tmp_path, capsys):
     for variant in ("pebble_uniform", "pebble_minmax_kmeans"):
         for seed in (1, 2):
-            make_run(tmp_path / "runs", "walker_walk", variant, 100, seed, [0, 10000, 20000],
-                     [0, 300 + 50 * seed, 600 + (variant == "pebble_minmax_kmeans") * 100])
+            make_run(
+                tmp_path / "runs",
+                "walker_walk",
+                variant,
+                100,
+                seed,
+                [0, 10000, 20000],
+                [0, 300 + 50 * seed, 600 + (variant == "pebble_minmax_kmeans") * 100],
+            )
     ref = tmp_path / "ref.csv"
     ref.write_text("env,label,step,return\nwalker_walk,published SAC,0,0\nwalker_walk,published SAC,20000,900\n")
     out = tmp_path / "fig"
-    assert compare.main([str(tmp_path / "runs"), "--out", str(out), "--per-seed", "--svg", "--reference", str(ref),
-                         "--last-k", "1"]) == 0
+    assert (
+        compare.main(
+            [str(tmp_path / "runs"), "--out", str(out), "--per-seed", "--svg", "--reference", str(ref), "--last-k", "1"]
+        )
+        == 0
+    )
     for name in ("walker_walk_curves", "walker_walk_per_seed"):
         for ext in ("png", "pdf", "svg"):
             assert (out / f"{name}.{ext}").stat().st_size > 1000
@@ -140,14 +167,17 @@ def test_a_real_small_run_renders_end_to_end(small_runs, tmp_path):
     assert "pebble_uniform | 30 | 1 |" in (out / "results.md").read_text()
 
 
-@pytest.mark.parametrize("case,message", [
-    ("empty", "no eval.csv found"),
-    ("no rows", "no usable run"),
-    ("missing columns", "no usable run"),
-    ("bad reference", "lacks columns"),
-    ("missing path", "does-not-exist: no such file or directory"),
-    ("out is a file", "is a file: give a directory"),
-])
+@pytest.mark.parametrize(
+    "case,message",
+    [
+        ("empty", "no eval.csv found"),
+        ("no rows", "no usable run"),
+        ("missing columns", "no usable run"),
+        ("bad reference", "lacks columns"),
+        ("missing path", "does-not-exist: no such file or directory"),
+        ("out is a file", "is a file: give a directory"),
+    ],
+)
 def test_bad_input_is_a_one_line_error(tmp_path, capsys, case, message):
     root = tmp_path / "runs"
     root.mkdir()
@@ -185,7 +215,7 @@ def test_a_cut_short_last_row_is_skipped_with_a_note(tmp_path, capsys):
     d = make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10], [1, 2])
     with open(d / "eval.csv", "a") as f:
         f.write("20,0,3")  # killed mid-row: the row ends after three cells
-    run, = runs_of(tmp_path)
+    (run,) = runs_of(tmp_path)
     assert list(run.step) == [0, 10] and list(run.ret) == [1, 2]
     assert "skipped its cut-short last row" in capsys.readouterr().err
     (d / "eval.csv").write_text((d / "eval.csv").read_text().replace("10,0,2", "10,0,x"))

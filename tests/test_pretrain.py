@@ -60,8 +60,13 @@ def test_pretrain_update_uses_intrinsic_reward_over_all_stored_states():
     buf = pu.ReplayBuffer(100, 4, 2, torch.device("cpu"))
     rng = np.random.default_rng(0)
     for _ in range(60):
-        buf.add(rng.normal(size=4).astype(np.float32), rng.uniform(-1, 1, 2).astype(np.float32), 0.5,
-                rng.normal(size=4).astype(np.float32), 1.0)
+        buf.add(
+            rng.normal(size=4).astype(np.float32),
+            rng.uniform(-1, 1, 2).astype(np.float32),
+            0.5,
+            rng.normal(size=4).astype(np.float32),
+            1.0,
+        )
     stats = pu.RunningStd(torch.device("cpu"), bpref_quirks=True)
     out = pu.pretrain_update(agent, buf, stats, args, np.random.default_rng(3), update_target=True)
     obs = buf.obs[:60][torch.from_numpy(np.random.default_rng(3).integers(0, 60, size=32))].numpy()

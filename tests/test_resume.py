@@ -1,4 +1,5 @@
 """Never lose a run: killed at arbitrary points and resumed, a run ends exactly as if never stopped."""
+
 import json
 import shutil
 import signal
@@ -16,13 +17,28 @@ RUN = ("walker_walk", "pebble_uniform", "feedback30", "seed7")
 
 
 def command(out):
-    return [sys.executable, str(ROOT / "pebble_uniform.py"), "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS,
-            "--checkpoint-every", "400", "--output-dir", str(out)]
+    return [
+        sys.executable,
+        str(ROOT / "pebble_uniform.py"),
+        "--env",
+        "walker_walk",
+        "--seed",
+        "7",
+        *SMALL_FLAGS,
+        "--checkpoint-every",
+        "400",
+        "--output-dir",
+        str(out),
+    ]
 
 
-def interrupt(out, sig, after):
-    """Starts the run, sends `sig` after `after` seconds; returns the exit status and stderr."""
+def interrupt(out, sig, after, once=None):
+    """Starts the run, sends `sig` after `after` seconds (or, given `once`, as soon as that file exists: a loaded
+    machine may take longer); returns the exit status and stderr."""
     proc = subprocess.Popen(command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while once is not None and not once.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
     time.sleep(after)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
@@ -35,7 +51,9 @@ def assert_same_run(a, b):
     wa, wb = (torch.load(d / "model_final.pt") for d in (a, b))
     for part in ("actor", "critic", "critic_target", "reward_model"):
         assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
-    assert json.loads((a / "DONE").read_text())["total_feedback"] == json.loads((b / "DONE").read_text())["total_feedback"]
+    assert (
+        json.loads((a / "DONE").read_text())["total_feedback"] == json.loads((b / "DONE").read_text())["total_feedback"]
+    )
 
 
 def test_killed_and_resumed_runs_end_identical_to_the_uninterrupted_run(tmp_path, small_runs):
@@ -66,7 +84,7 @@ def test_killed_and_resumed_runs_end_identical_to_the_uninterrupted_run(tmp_path
 
 def test_a_corrupt_checkpoint_is_named_and_the_previous_one_is_used(tmp_path, small_runs):
     run = tmp_path.joinpath(*RUN)
-    status, _ = interrupt(tmp_path, signal.SIGTERM, 9.0)
+    status, _ = interrupt(tmp_path, signal.SIGTERM, 0.0, once=run / "checkpoint.prev.pt")
     assert status == EXIT_PREEMPTED and (run / "checkpoint.prev.pt").exists()
     data = (run / "checkpoint.pt").read_bytes()
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 3])  # truncated
@@ -79,18 +97,42 @@ def test_a_corrupt_checkpoint_is_named_and_the_previous_one_is_used(tmp_path, sm
 def test_finished_runs_are_left_alone(small_runs, tmp_path):
     out = small_runs[0].parents[3]
     before = (small_runs[0] / "eval.csv").read_text()
-    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out))
+    proc = run_script(
+        "pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out)
+    )
     assert "holds a finished run (DONE); nothing to do" in proc.stderr
-    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out),
-                      "--resume", "never", check=False)
+    proc = run_script(
+        "pebble_uniform.py",
+        "--env",
+        "walker_walk",
+        "--seed",
+        "7",
+        *SMALL_FLAGS,
+        "--output-dir",
+        str(out),
+        "--resume",
+        "never",
+        check=False,
+    )
     assert proc.returncode == 2 and "already holds a finished run" in proc.stderr
     assert (small_runs[0] / "eval.csv").read_text() == before
 
 
 def test_a_run_with_other_flags_is_never_resumed_into(small_runs):
     out = small_runs[0].parents[3]
-    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out),
-                      "--teacher-beta", "2", check=False)
+    proc = run_script(
+        "pebble_uniform.py",
+        "--env",
+        "walker_walk",
+        "--seed",
+        "7",
+        *SMALL_FLAGS,
+        "--output-dir",
+        str(out),
+        "--teacher-beta",
+        "2",
+        check=False,
+    )
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1 and "holds a run with other flags (teacher_beta)" in err[0]
 
@@ -99,8 +141,23 @@ def test_settings_that_do_not_change_results_are_not_part_of_a_runs_identity(sma
     """Threads, checkpoint interval, progress lines, keep-checkpoints, resume mode and a moved output dir."""
     moved = tmp_path / "moved"
     shutil.copytree(small_runs[0].parents[3], moved)
-    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(moved),
-                      "--num-threads", "1", "--checkpoint-every", "7", "--progress-every", "5", "--keep-checkpoints")
+    proc = run_script(
+        "pebble_uniform.py",
+        "--env",
+        "walker_walk",
+        "--seed",
+        "7",
+        *SMALL_FLAGS,
+        "--output-dir",
+        str(moved),
+        "--num-threads",
+        "1",
+        "--checkpoint-every",
+        "7",
+        "--progress-every",
+        "5",
+        "--keep-checkpoints",
+    )
     assert "holds a finished run (DONE); nothing to do" in proc.stderr
 
 
@@ -109,8 +166,17 @@ def test_an_unreadable_checkpoint_without_a_previous_one_says_what_to_do(small_r
     shutil.copytree(small_runs[0], run)
     (run / "DONE").unlink()
     (run / "checkpoint.pt").write_bytes(b"")  # empty: a disk that filled up
-    proc = run_script("pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir",
-                      str(tmp_path), check=False)
+    proc = run_script(
+        "pebble_uniform.py",
+        "--env",
+        "walker_walk",
+        "--seed",
+        "7",
+        *SMALL_FLAGS,
+        "--output-dir",
+        str(tmp_path),
+        check=False,
+    )
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1, err
     assert "no readable checkpoint" in err[0] and "checkpoint.pt is unreadable" in err[0] and "--overwrite" in err[0]
@@ -121,12 +187,18 @@ def test_sac_true_reward_resumes_exactly_too(tmp_path):
     flags = list(SMALL_FLAGS)
     for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):
         i = flags.index(flag)
-        del flags[i:i + 2]
+        del flags[i : i + 2]
     cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--seed", "3", *flags, "--checkpoint-every", "300"]
-    subprocess.run([*cmd, "--output-dir", str(tmp_path / "a"), "--keep-checkpoints"], cwd=ROOT, check=True,
-                   capture_output=True)
-    proc = subprocess.Popen([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    subprocess.run(
+        [*cmd, "--output-dir", str(tmp_path / "a"), "--keep-checkpoints"], cwd=ROOT, check=True, capture_output=True
+    )
+    proc = subprocess.Popen(
+        [*cmd, "--output-dir", str(tmp_path / "b")],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(7)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=300) == EXIT_PREEMPTED

@@ -17,8 +17,12 @@ def test_preference_loss_matches_hand_computation():
     def p2(r1, r2):  # Bradley-Terry P(segment 2 preferred)
         return math.exp(r2) / (math.exp(r1) + math.exp(r2))
 
-    expected = [-math.log(p2(1, 3)), -math.log(1 - p2(2, 0.5)), -math.log(p2(0.2, 0.2)),
-                -0.5 * math.log(p2(1, -1)) - 0.5 * math.log(1 - p2(1, -1))]
+    expected = [
+        -math.log(p2(1, 3)),
+        -math.log(1 - p2(2, 0.5)),
+        -math.log(p2(0.2, 0.2)),
+        -0.5 * math.log(p2(1, -1)) - 0.5 * math.log(1 - p2(1, -1)),
+    ]
     assert pu.preference_loss(logits, labels).item() == pytest.approx(np.mean(expected), rel=1e-6)
 
 
@@ -28,7 +32,7 @@ def test_pebble_ensemble_architecture():
     assert len(model.members) == 3
     for m in model.members:
         linears = [x for x in m if isinstance(x, torch.nn.Linear)]
-        assert [(l.in_features, l.out_features) for l in linears] == [(30, 256), (256, 256), (256, 256), (256, 1)]
+        assert [(x.in_features, x.out_features) for x in linears] == [(30, 256), (256, 256), (256, 256), (256, 1)]
         assert sum(isinstance(x, torch.nn.LeakyReLU) for x in m) == 3 and isinstance(m[-1], torch.nn.Tanh)
 
 
@@ -36,10 +40,19 @@ def test_diverse_ensemble_has_three_architectures_with_nonlinearities():
     model = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse")), CPU)
     wn, drop, deep = model.members
     assert sum(isinstance(x, torch.nn.PReLU) for x in wn) == 3
-    assert all(torch.nn.utils.parametrize.is_parametrized(x) for x in wn if isinstance(x, torch.nn.Linear)
-               and x.out_features == 256)
-    assert sum(isinstance(x, torch.nn.Dropout) for x in drop) == 3 and sum(isinstance(x, torch.nn.LeakyReLU) for x in drop) == 3
-    assert sum(isinstance(x, torch.nn.Linear) for x in deep) == 10 and sum(isinstance(x, torch.nn.LeakyReLU) for x in deep) == 9
+    assert all(
+        torch.nn.utils.parametrize.is_parametrized(x)
+        for x in wn
+        if isinstance(x, torch.nn.Linear) and x.out_features == 256
+    )
+    assert (
+        sum(isinstance(x, torch.nn.Dropout) for x in drop) == 3
+        and sum(isinstance(x, torch.nn.LeakyReLU) for x in drop) == 3
+    )
+    assert (
+        sum(isinstance(x, torch.nn.Linear) for x in deep) == 10
+        and sum(isinstance(x, torch.nn.LeakyReLU) for x in deep) == 9
+    )
     # prediction is deterministic (dropout off) and is the member mean
     x = torch.randn(7, 30)
     r = model.predict(x)
@@ -60,7 +73,7 @@ def test_diverse_literal_is_figure_17_as_written():
     with torch.no_grad():  # linear: the pre-activation output of a mix is the mix of the outputs
         a, b = torch.randn(5, 30), torch.randn(5, 30)
         deep.eval()
-        f = lambda v: deep[:-1](v)
+        f = deep[:-1]  # the member without its output activation
         assert torch.allclose(f(0.3 * a + 0.7 * b), 0.3 * f(a) + 0.7 * f(b), atol=1e-5)
     x = torch.randn(7, 30)
     assert not torch.equal(model.predict(x), model.predict(x))

@@ -17,8 +17,13 @@ def make_agent(**kw):
 
 def batch(n=16, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(n, OBS, generator=g), torch.rand(n, ACT, generator=g) * 2 - 1, torch.randn(n, 1, generator=g),
-            torch.randn(n, OBS, generator=g), torch.ones(n, 1))
+    return (
+        torch.randn(n, OBS, generator=g),
+        torch.rand(n, ACT, generator=g) * 2 - 1,
+        torch.randn(n, 1, generator=g),
+        torch.randn(n, OBS, generator=g),
+        torch.ones(n, 1),
+    )
 
 
 def test_networks_use_orthogonal_init_and_zero_bias():
@@ -132,7 +137,7 @@ def test_bf16_keeps_a_td_error_of_one_hundredth_at_q_near_100():
         q1_autocast, _ = agent.critic(obs, act)
     assert q1.dtype == q1_autocast.dtype == torch.float32 and torch.allclose(q1_autocast, torch.tensor(100.3))
     loss = agent.update(obs, act, reward, next_obs, not_done, update_target=False)["critic_loss"].item()
-    assert loss == pytest.approx(2 * 0.01 ** 2, rel=5e-3)  # one MSE per Q head (fp32 holds 100.31 - 100.3 to 1e-3)
+    assert loss == pytest.approx(2 * 0.01**2, rel=5e-3)  # one MSE per Q head (fp32 holds 100.31 - 100.3 to 1e-3)
     for q in (agent.critic.q1, agent.critic.q2):
         assert q[-1].bias.grad.item() == pytest.approx(2 * -0.01, rel=5e-3)  # d/db mean((b - y)^2) = 2(b - y)
 

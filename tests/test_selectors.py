@@ -1,4 +1,5 @@
 """Every query selector: exact counts, hand-made ensembles, wiring, and each script end to end."""
+
 import importlib
 import math
 
@@ -9,8 +10,15 @@ from hypothesis import strategies as st
 
 from conftest import SMALL_FLAGS, read_csv, run_script
 
-SELECTORS = ["pebble_uniform", "pebble_disagreement", "pebble_entropy", "pebble_extreme_disagreement",
-             "pebble_fixed_centroids", "pebble_minmax_kmeans", "pebble_kcenter"]
+SELECTORS = [
+    "pebble_uniform",
+    "pebble_disagreement",
+    "pebble_entropy",
+    "pebble_extreme_disagreement",
+    "pebble_fixed_centroids",
+    "pebble_minmax_kmeans",
+    "pebble_kcenter",
+]
 
 
 class FakeEnsemble:
@@ -41,7 +49,9 @@ def test_disagreement_and_entropy_scores_by_hand():
     mod = importlib.import_module("pebble_entropy")
     q = tagged_queries(mod, [0, 1], [0, 0])
     h75 = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25))
-    np.testing.assert_allclose(mod.mean_member_entropy(model, q), [math.log(2), (2 * h75 + math.log(2)) / 3], atol=1e-12)
+    np.testing.assert_allclose(
+        mod.mean_member_entropy(model, q), [math.log(2), (2 * h75 + math.log(2)) / 3], atol=1e-12
+    )
 
 
 def test_extreme_pairs_takes_top_and_bottom_by_disagreement():
@@ -86,6 +96,12 @@ def test_ranking_selectors_pick_the_top_of_the_candidates_they_draw(name):
     np.testing.assert_array_equal(chosen.r2, candidates.r2[second])
 
 
+def pair_rows(q, idx, features=slice(None)) -> np.ndarray:
+    """Both segments of the pairs idx of q, flattened into one row per pair (only `features` of each step)."""
+    sa1, sa2 = q.sa1[idx][:, :, features], q.sa2[idx][:, :, features]
+    return np.concatenate([sa1.reshape(len(sa1), -1), sa2.reshape(len(sa2), -1)], 1)
+
+
 @pytest.mark.parametrize("features", ["first", "pair"])
 @pytest.mark.parametrize("name", ["pebble_minmax_kmeans", "pebble_fixed_centroids"])
 def test_clustering_selectors_keep_candidate_pairs_intact(name, features):
@@ -94,9 +110,10 @@ def test_clustering_selectors_keep_candidate_pairs_intact(name, features):
     args = mod.resolve(mod.Args(segment=5, large_batch=5, cluster_features=features))
     chosen = mod.select_queries(pool, None, None, n, args, np.random.default_rng(1))
     candidates = mod.sample_uniform(pool, n * 5, args, np.random.default_rng(1))
-    flat = lambda q: np.concatenate([q.sa1.reshape(len(q.sa1), -1), q.sa2.reshape(len(q.sa2), -1)], 1)
-    rows = {row.tobytes(): i for i, row in enumerate(flat(candidates))}
-    picked = [rows[row.tobytes()] for row in flat(chosen)]  # every chosen pair is one candidate, whole
+    rows = {row.tobytes(): i for i, row in enumerate(pair_rows(candidates, slice(None)))}
+    picked = [
+        rows[row.tobytes()] for row in pair_rows(chosen, slice(None))
+    ]  # every chosen pair is one candidate, whole
     assert len(set(picked)) == n
     np.testing.assert_array_equal(chosen.r1, candidates.r1[picked])
 
@@ -123,8 +140,14 @@ def test_cluster_features_first_clusters_the_first_segments_only(name):
 
 
 @settings(max_examples=25, deadline=None)
-@given(name=st.sampled_from(SELECTORS), n=st.integers(1, 20), large_batch=st.integers(1, 6), segment=st.integers(1, 10),
-       episodes=st.integers(1, 4), seed=st.integers(0, 10**6))
+@given(
+    name=st.sampled_from(SELECTORS),
+    n=st.integers(1, 20),
+    large_batch=st.integers(1, 6),
+    segment=st.integers(1, 10),
+    episodes=st.integers(1, 4),
+    seed=st.integers(0, 10**6),
+)
 def test_property_every_selector_returns_exactly_reward_batch_pairs(name, n, large_batch, segment, episodes, seed):
     mod = importlib.import_module(name)
     pool = make_pool(mod, episodes=episodes, horizon=12, seed=seed)
@@ -135,25 +158,56 @@ def test_property_every_selector_returns_exactly_reward_batch_pairs(name, n, lar
     assert q.sa1.shape == q.sa2.shape == (n, segment, 5) and q.r1.shape == q.r2.shape == (n, segment)
 
 
-@pytest.mark.parametrize("name,default", [("pebble_uniform", "pebble"), ("pebble_disagreement", "pebble"),
-                                          ("pebble_entropy", "pebble"), ("pebble_extreme_disagreement", "diverse"),
-                                          ("pebble_fixed_centroids", "diverse"), ("pebble_minmax_kmeans", "diverse"),
-                                          ("pebble_kcenter", "pebble")])
+@pytest.mark.parametrize(
+    "name,default",
+    [
+        ("pebble_uniform", "pebble"),
+        ("pebble_disagreement", "pebble"),
+        ("pebble_entropy", "pebble"),
+        ("pebble_extreme_disagreement", "diverse"),
+        ("pebble_fixed_centroids", "diverse"),
+        ("pebble_minmax_kmeans", "diverse"),
+        ("pebble_kcenter", "pebble"),
+    ],
+)
 def test_default_ensembles(name, default):
     assert importlib.import_module(name).Args().ensemble == default
 
 
 def test_minmax_and_fixed_centroid_defaults():
     mm, fc = (importlib.import_module(n).Args() for n in ("pebble_minmax_kmeans", "pebble_fixed_centroids"))
-    assert (mm.init, mm.select, mm.distance, mm.pca_variance, mm.pca_components, mm.attempts, mm.score, mm.n_clusters,
-            mm.max_iter, mm.tol) == ("minmax", "minmax", "euclidean", 0.95, None, 5, "combined", 2, 1000, 1e-5)
-    assert (fc.init, fc.select, fc.distance, fc.pca_components, fc.attempts, fc.score, fc.n_clusters, fc.max_iter) == \
-        ("kmeans++", "random", "manhattan", 50, 5, "silhouette", 2, 0)
+    assert (
+        mm.init,
+        mm.select,
+        mm.distance,
+        mm.pca_variance,
+        mm.pca_components,
+        mm.attempts,
+        mm.score,
+        mm.n_clusters,
+        mm.max_iter,
+        mm.tol,
+    ) == ("minmax", "minmax", "euclidean", 0.95, None, 5, "combined", 2, 1000, 1e-5)
+    assert (fc.init, fc.select, fc.distance, fc.pca_components, fc.attempts, fc.score, fc.n_clusters, fc.max_iter) == (
+        "kmeans++",
+        "random",
+        "manhattan",
+        50,
+        5,
+        "silhouette",
+        2,
+        0,
+    )
 
 
-@pytest.mark.parametrize("argv,message", [(["--pca-variance", "1.5"], "--pca-variance must be in (0, 1]"),
-                                          (["--n-clusters", "0"], "--n-clusters and --attempts must be >= 1"),
-                                          (["--pca-components", "0"], "--pca-components must be >= 1")])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--pca-variance", "1.5"], "--pca-variance must be in (0, 1]"),
+        (["--n-clusters", "0"], "--n-clusters and --attempts must be >= 1"),
+        (["--pca-components", "0"], "--pca-components must be >= 1"),
+    ],
+)
 def test_variant_flags_are_validated(argv, message, tmp_path):
     proc = run_script("pebble_minmax_kmeans.py", *argv, "--output-dir", str(tmp_path), check=False)
     err = proc.stderr.strip().splitlines()
@@ -209,11 +263,9 @@ def test_kcenter_selects_whole_candidate_pairs_by_their_states_against_the_label
     keep = np.arange(n * 4)
     if prefilter != "none":
         score = (kc.disagreement if prefilter == "disagreement" else kc.mean_member_entropy)(model, candidates)
-        keep = np.argsort(-score, kind="stable")[:n * 2]
-    obs = pool.obs_dim
-    feats = lambda q, idx: np.concatenate([q.sa1[idx, :, :obs].reshape(len(idx), -1),
-                                           q.sa2[idx, :, :obs].reshape(len(idx), -1)], 1)
-    expected = keep[brute_force_kcenter(feats(candidates, keep), feats(first, np.arange(5)), n)]
+        keep = np.argsort(-score, kind="stable")[: n * 2]
+    obs = slice(None, pool.obs_dim)
+    expected = keep[brute_force_kcenter(pair_rows(candidates, keep, obs), pair_rows(first, np.arange(5), obs), n)]
     for part, name in zip(chosen, chosen._fields):
         np.testing.assert_array_equal(part, getattr(candidates, name)[expected], err_msg=name)
 
@@ -227,4 +279,6 @@ def test_variant_runs_end_to_end_and_writes_what_the_baseline_writes(name, small
     for table in ("train.csv", "eval.csv", "sessions.csv"):
         assert list(read_csv(run / table)[0]) == list(read_csv(baseline / table)[0])
     sessions = read_csv(run / "sessions.csv")
-    assert [int(r["step"]) for r in sessions] == [1500, 2000, 2500] and [int(r["queries"]) for r in sessions] == [10] * 3
+    assert [int(r["step"]) for r in sessions] == [1500, 2000, 2500] and [int(r["queries"]) for r in sessions] == [
+        10
+    ] * 3

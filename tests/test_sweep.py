@@ -1,4 +1,5 @@
 """Launching many runs: the cell table, scripts/run_seeds.sh, and a real Slurm array with a pre-emption."""
+
 import os
 import shutil
 import signal
@@ -23,16 +24,30 @@ def test_cells_commands_and_run_directories():
     assert len(cells) == 2 * (2 * 2 + 2)  # sac_true_reward: one cell per env and seed, whatever the budgets
     cell = sweep.Cell("quadruped_walk", "minmax_kmeans", 500, 3)
     assert sweep.command(cell, "out", ["--tag", "bf16"]) == [
-        "python", "pebble_minmax_kmeans.py", "--env", "quadruped_walk", "--seed", "3", "--output-dir", "out",
-        "--max-feedback", "500", "--tag", "bf16"]
-    assert sweep.run_dir(cell, "out", ["--tag", "bf16"]) == Path("out/quadruped_walk/pebble_minmax_kmeans_bf16/feedback500/seed3")
+        "python",
+        "pebble_minmax_kmeans.py",
+        "--env",
+        "quadruped_walk",
+        "--seed",
+        "3",
+        "--output-dir",
+        "out",
+        "--max-feedback",
+        "500",
+        "--tag",
+        "bf16",
+    ]
+    assert sweep.run_dir(cell, "out", ["--tag", "bf16"]) == Path(
+        "out/quadruped_walk/pebble_minmax_kmeans_bf16/feedback500/seed3"
+    )
     sac = sweep.Cell("walker_walk", "sac_true_reward", 0, 1)
     assert "--max-feedback" not in sweep.command(sac, "out") and sweep.run_dir(sac, "out").parts[-2] == "feedback0"
 
 
 def test_unknown_variants_are_refused():
-    proc = subprocess.run([sys.executable, "scripts/sweep.py", "list", "--variants", "kmeans"], cwd=ROOT,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "scripts/sweep.py", "list", "--variants", "kmeans"], cwd=ROOT, capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "unknown variants ['kmeans']" in proc.stderr
 
 
@@ -43,8 +58,9 @@ def test_the_slurm_script_writes_its_logs_to_a_folder_that_exists(tmp_path, caps
 
 
 def run_seeds(*args):
-    return subprocess.run(["bash", "scripts/run_seeds.sh", *args], cwd=ROOT, capture_output=True, text=True,
-                          env=ENV, timeout=600)
+    return subprocess.run(
+        ["bash", "scripts/run_seeds.sh", *args], cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=600
+    )
 
 
 def test_run_seeds_skips_finished_cells_and_runs_the_rest_in_parallel(tmp_path, small_runs):
@@ -126,13 +142,39 @@ def squeue(env, job, fmt="%i %T"):
 def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs):
     out = tmp_path / "runs"
     script = tmp_path / "sweep.sbatch"
-    gen = subprocess.run([sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30",
-                          "--output-dir", str(out), "--cpus", str(os.cpu_count()), "--mem", "1G", "--time", "10:00", "--",
-                          *SMALL_FLAGS, "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
+    gen = subprocess.run(
+        [
+            sys.executable,
+            "scripts/sweep.py",
+            "slurm",
+            "--seeds",
+            "7",
+            "8",
+            "--budgets",
+            "30",
+            "--output-dir",
+            str(out),
+            "--cpus",
+            str(os.cpu_count()),
+            "--mem",
+            "1G",
+            "--time",
+            "10:00",
+            "--",
+            *SMALL_FLAGS,
+            "--checkpoint-every",
+            "400",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     script.write_text(gen.stdout)
     assert (out / "logs").is_dir()  # made by sweep.py: Slurm needs the --output folder before the task starts
-    job = subprocess.run(["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True,
-                         check=True).stdout.strip()
+    job = subprocess.run(
+        ["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True, check=True
+    ).stdout.strip()
     first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
     deadline = time.time() + 300
     while not (first / "checkpoint.pt").exists():  # task 0 is running and has checkpointed: pre-empt it
@@ -159,16 +201,39 @@ def test_a_packed_task_runs_its_cells_side_by_side_and_requeues_them_together(tm
     """--jobs-per-gpu 2: the array task's shell (run here without Slurm, scontrol faked) starts both runs, passes
     USR1 on to both, requeues itself once both have checkpointed, and the rerun task resumes and finishes both."""
     out = tmp_path / "runs"
-    gen = subprocess.run([sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30",
-                          "--output-dir", str(out), "--cpus", "1", "--jobs-per-gpu", "2", "--", *SMALL_FLAGS,
-                          "--checkpoint-every", "400"], cwd=ROOT, capture_output=True, text=True, check=True)
+    gen = subprocess.run(
+        [
+            sys.executable,
+            "scripts/sweep.py",
+            "slurm",
+            "--seeds",
+            "7",
+            "8",
+            "--budgets",
+            "30",
+            "--output-dir",
+            str(out),
+            "--cpus",
+            "1",
+            "--jobs-per-gpu",
+            "2",
+            "--",
+            *SMALL_FLAGS,
+            "--checkpoint-every",
+            "400",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "#SBATCH --array=0-0" in gen.stdout and "#SBATCH --cpus-per-task=2" in gen.stdout
     assert "#SBATCH --signal=B:USR1@300" in gen.stdout
     script = tmp_path / "task.sh"
     script.write_text(gen.stdout)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
-    (bin_dir / "scontrol").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path / 'scontrol.log'}\n")
+    (bin_dir / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "scontrol.log"}\n')
     (bin_dir / "scontrol").chmod(0o755)
     env = dict(ENV, PATH=f"{bin_dir}:{ENV['PATH']}", SLURM_ARRAY_TASK_ID="0", SLURM_ARRAY_JOB_ID="41")
     runs = [out / "walker_walk" / "pebble_uniform" / "feedback30" / f"seed{s}" for s in (7, 8)]

@@ -11,6 +11,7 @@ pseudocode of the training loop in BPref's train_PEBBLE.py, written independentl
 `CLEANPEBBLE_TIMELINE_SCRIPT=path/to/mutant.py` points the baseline's test at another file: scripts/mutants.py
 uses it to check that deliberate breaks of the schedule make this test fail.
 """
+
 import importlib.util
 import json
 import os
@@ -29,9 +30,12 @@ EPISODE = 1000  # walker_walk
 # 2000 steps: one in the loop (before the session of that step), one at the end that only the final evaluation makes
 FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]), **{"--max-feedback": "25", "--eval-frequency": "2000"})
 NUM_SEED, NUM_UNSUP, NUM_TRAIN = (int(FLAGS[f]) for f in ("--num-seed-steps", "--num-unsup-steps", "--num-train-steps"))
-NUM_INTERACT, MAX_FEEDBACK, REWARD_BATCH = (int(FLAGS[f]) for f in ("--num-interact", "--max-feedback", "--reward-batch"))
-RESET_UPDATE, EVAL_FREQUENCY, EVAL_EPISODES = (int(FLAGS[f]) for f in ("--reset-update", "--eval-frequency",
-                                                                        "--num-eval-episodes"))
+NUM_INTERACT, MAX_FEEDBACK, REWARD_BATCH = (
+    int(FLAGS[f]) for f in ("--num-interact", "--max-feedback", "--reward-batch")
+)
+RESET_UPDATE, EVAL_FREQUENCY, EVAL_EPISODES = (
+    int(FLAGS[f]) for f in ("--reset-update", "--eval-frequency", "--num-eval-episodes")
+)
 TARGET_FREQUENCY, TOP_K = 2, 5  # the defaults (critic_target_update_frequency, top_k)
 
 
@@ -46,8 +50,11 @@ def bpref_timeline(feedback: bool) -> list:
             events.append((step, "act", "stochastic"))
         if step == first:
             if feedback:
-                events += [(step, "queries", ("uniform", REWARD_BATCH)), (step, "train_reward", None),
-                           (step, "relabel", step)]
+                events += [
+                    (step, "queries", ("uniform", REWARD_BATCH)),
+                    (step, "train_reward", None),
+                    (step, "relabel", step),
+                ]
                 total += REWARD_BATCH
             events.append((step, "reset_critic", None))
             events += [(step, "update", ("sac", i % TARGET_FREQUENCY == 0)) for i in range(RESET_UPDATE)]
@@ -78,7 +85,9 @@ class Recorder:
         self.step = 0  # training env steps taken
         self.envs = []  # every DMCEnv made: the training env first, then the evaluation env
         self.agent = self.buffer = self.stats = None  # the run's SAC, ReplayBuffer and RunningStd
-        self.in_pretrain = self.in_selection = self.in_eval = False  # inside pretrain_update / select_queries / evaluate
+        self.in_pretrain = self.in_selection = self.in_eval = (
+            False  # inside pretrain_update / select_queries / evaluate
+        )
         self.obs = {}  # id(env): the observation its last reset or step returned
         self.seed_actions = []
         self.eval_steps = 0
@@ -97,8 +106,9 @@ class Recorder:
 
         @wrap(mod.DMCEnv)
         def step(orig, env, action):
-            deterministic = self.agent is not None and np.allclose(action, self.mean_action(self.obs[id(env)]),
-                                                                   atol=1e-6)
+            deterministic = self.agent is not None and np.allclose(
+                action, self.mean_action(self.obs[id(env)]), atol=1e-6
+            )
             if env is self.envs[0]:
                 if self.step < NUM_SEED:
                     self.seed_actions.append(np.asarray(action))
@@ -130,7 +140,7 @@ class Recorder:
             before = flat(agent.critic_target)
             if self.in_pretrain:
                 self.check_intrinsic(obs, reward)
-            elif not torch.isin(reward, self.buffer.reward[:self.buffer.size]).all():
+            elif not torch.isin(reward, self.buffer.reward[: self.buffer.size]).all():
                 self.problems.append(f"step {self.step}: a SAC update's rewards are not the buffer's")
             out = orig(agent, obs, act, reward, next_obs, not_done, update_target)
             changed = not torch.equal(before, flat(agent.critic_target))
@@ -141,16 +151,28 @@ class Recorder:
         def reset_critic(orig, agent):
             if self.agent is None:  # the constructor's call
                 return orig(agent)
-            old = dict(critic=agent.critic, critic_target=agent.critic_target, critic_opt=agent.critic_opt,
-                       actor=agent.actor, actor_opt=agent.actor_opt, alpha_opt=agent.alpha_opt)
+            old = dict(
+                critic=agent.critic,
+                critic_target=agent.critic_target,
+                critic_opt=agent.critic_opt,
+                actor=agent.actor,
+                actor_opt=agent.actor_opt,
+                alpha_opt=agent.alpha_opt,
+            )
             actor, critic, log_alpha = flat(agent.actor), flat(agent.critic), agent.log_alpha.item()
             orig(agent)
             replaced = {k for k in old if getattr(agent, k) is not old[k]}
             if replaced != {"critic", "critic_target", "critic_opt"}:
                 self.problems.append(f"reset_critic replaced {sorted(replaced)}, not the critic, target and optimiser")
-            if torch.equal(flat(agent.critic), critic) or not torch.equal(flat(agent.critic), flat(agent.critic_target)):
+            if torch.equal(flat(agent.critic), critic) or not torch.equal(
+                flat(agent.critic), flat(agent.critic_target)
+            ):
                 self.problems.append("the reset critic is not new, or its target is not a copy of it")
-            if agent.critic_opt.state or not torch.equal(flat(agent.actor), actor) or agent.log_alpha.item() != log_alpha:
+            if (
+                agent.critic_opt.state
+                or not torch.equal(flat(agent.actor), actor)
+                or agent.log_alpha.item() != log_alpha
+            ):
                 self.problems.append("the critic optimiser kept its state, or the actor or alpha changed at the reset")
             self.record("reset_critic", None)
 
@@ -174,6 +196,7 @@ class Recorder:
             self.stats = stats
 
         if hasattr(mod, "select_queries"):
+
             @wrap(mod)
             def sample_uniform(orig, pool, n, *a, **k):
                 if not self.in_selection:
@@ -212,7 +235,9 @@ class Recorder:
             finally:
                 self.in_eval = False
             if self.eval_steps != episodes * EPISODE:
-                self.problems.append(f"step {self.step}: evaluation took {self.eval_steps} steps for {episodes} episodes")
+                self.problems.append(
+                    f"step {self.step}: evaluation took {self.eval_steps} steps for {episodes} episodes"
+                )
             self.record("eval", episodes)
             return out
 
@@ -223,7 +248,9 @@ class Recorder:
                 orig = getattr(owner, fn.__name__)
                 monkeypatch.setattr(owner, fn.__name__, lambda *a, **k: fn(orig, *a, **k))
                 return fn
+
             return install
+
         return decorator
 
     def record(self, kind: str, detail) -> None:
@@ -236,7 +263,7 @@ class Recorder:
 
     @torch.no_grad()
     def check_intrinsic(self, obs, reward) -> None:
-        d = torch.cdist(obs.double(), self.buffer.obs[:self.buffer.size].double())
+        d = torch.cdist(obs.double(), self.buffer.obs[: self.buffer.size].double())
         kth = d.sort(dim=1).values[:, TOP_K]  # the state itself sits at distance 0
         expected = (kth / self.stats.std.double()).float().unsqueeze(-1)
         if not torch.allclose(reward, expected, rtol=1e-4, atol=1e-6):
@@ -256,8 +283,11 @@ SCRIPTS = {"pebble_uniform.py": True, "sac_true_reward.py": False}  # script: do
 @pytest.fixture(scope="module", params=sorted(SCRIPTS))
 def observed(request, tmp_path_factory):
     script = request.param
-    path = Path(os.environ.get("CLEANPEBBLE_TIMELINE_SCRIPT", ROOT / script)) if script == "pebble_uniform.py" \
+    path = (
+        Path(os.environ.get("CLEANPEBBLE_TIMELINE_SCRIPT", ROOT / script))
+        if script == "pebble_uniform.py"
         else ROOT / script
+    )
     mod = load_script(path)
     no_feedback_flags = ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update")
     flags = [x for k, v in FLAGS.items() if SCRIPTS[script] or k not in no_feedback_flags for x in (k, v)]
@@ -278,8 +308,9 @@ def observed(request, tmp_path_factory):
 def first_difference(observed: list, expected: list) -> str:
     for i, (o, e) in enumerate(zip(observed, expected)):
         if o != e:
-            return f"event {i}: observed {o}, expected {e}; before it: {observed[max(0, i - 3):i]}"
-    return f"{len(observed)} events observed, {len(expected)} expected; extra: {(observed + expected)[min(len(observed), len(expected)):][:5]}"
+            return f"event {i}: observed {o}, expected {e}; before it: {observed[max(0, i - 3) : i]}"
+    extra = (observed + expected)[min(len(observed), len(expected)) :]
+    return f"{len(observed)} events observed, {len(expected)} expected; extra: {extra[:5]}"
 
 
 def test_the_timeline_is_bprefs_event_for_event(observed):
@@ -314,11 +345,15 @@ def test_the_counters(observed):
     steps = [e[0] for e in bpref_timeline(True) if e[1] == "queries"]
     config = json.loads((run / "config.json").read_text())  # the schedule the run said it would follow
     assert config["sessions"] == 3 and [config["session_steps"], config["session_queries"]] == [
-        [int(r["step"]) for r in sessions], [int(r["queries"]) for r in sessions]]
+        [int(r["step"]) for r in sessions],
+        [int(r["queries"]) for r in sessions],
+    ]
     assert [int(r["step"]) for r in sessions] == steps == [1500, 2000, 2500]
     assert [int(r["session"]) for r in sessions] == [1, 2, 3] and summary["sessions"] == 3
     assert [int(r["queries"]) for r in sessions] == [10, 10, 5] == [int(r["labeled"]) for r in sessions]
-    assert [int(r["total_feedback"]) for r in sessions] == [10, 20, 25] == [int(r["labeled_feedback"]) for r in sessions]
+    assert (
+        [int(r["total_feedback"]) for r in sessions] == [10, 20, 25] == [int(r["labeled_feedback"]) for r in sessions]
+    )
     assert summary["total_feedback"] == MAX_FEEDBACK == 25 == summary["labeled_feedback"]
     # the train rows carry the counters as they were when each episode ended (before that step's session)
     assert [int(r["total_feedback"]) for r in train] == [0, 10, 25]

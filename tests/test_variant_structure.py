@@ -1,4 +1,5 @@
 """Every variant script is pebble_uniform.py except for its docstring and its marked variant regions."""
+
 import ast
 import difflib
 
@@ -17,12 +18,12 @@ def shared_lines(name: str) -> list:
     lines = src.splitlines()
     doc = ast.parse(src).body[0]
     assert isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant), f"{name}: no module docstring"
-    lines = lines[doc.end_lineno:]
+    lines = lines[doc.end_lineno :]
     for region in REGIONS:
         begin = [i for i, line in enumerate(lines) if f"{region}: begin" in line]
         end = [i for i, line in enumerate(lines) if f"{region}: end" in line]
         assert len(begin) == 1 and len(end) == 1 and begin[0] < end[0], f"{name}: banners of {region!r}"
-        lines = lines[:begin[0] + 1] + lines[end[0]:]
+        lines = lines[: begin[0] + 1] + lines[end[0] :]
     return lines
 
 
@@ -47,15 +48,35 @@ def test_shared_parts_are_identical_to_the_baseline(script):
 
 def top_level_sources(name: str) -> dict:
     src = (ROOT / name).read_text()
-    return {node.name: ast.get_source_segment(src, node) for node in ast.parse(src).body
-            if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+    return {
+        node.name: ast.get_source_segment(src, node)
+        for node in ast.parse(src).body
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef))
+    }
 
 
 def test_sac_true_reward_shares_the_baseline_code_verbatim():
-    """sac_true_reward.py has its own Args, resolve, validate and main; everything else it has is the baseline's."""
+    """sac_true_reward.py has its own Args, resolve, validate, main and configuration; everything else it has is the
+    baseline's."""
     base, sac = top_level_sources("pebble_uniform.py"), top_level_sources("sac_true_reward.py")
-    own = {"Args", "resolve", "validate", "main"}
+    own = {"Args", "resolve", "validate", "main", "configuration"}
     shared = set(sac) - own
-    assert {"SAC", "Actor", "DoubleQ", "ReplayBuffer", "knn_distance", "RunningStd", "pretrain_update", "evaluate"} <= shared
+    assert {
+        "SAC",
+        "Actor",
+        "DoubleQ",
+        "ReplayBuffer",
+        "knn_distance",
+        "RunningStd",
+        "pretrain_update",
+        "evaluate",
+        "Progress",
+        "UpdateMetrics",
+        "plan_run",
+        "open_run_dir",
+        "open_logs",
+        "save_checkpoint",
+        "finish",
+    } <= shared
     for name in sorted(shared):
         assert name in base and sac[name] == base[name], f"{name} drifted from pebble_uniform.py"
