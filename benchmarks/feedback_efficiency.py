@@ -1,6 +1,7 @@
 """Feedback efficiency: how well the reward model learns from the labels each query selector picks.
 
-    python benchmarks/feedback_efficiency.py                 # 2 envs x 11 arms x budgets 500, 1000 x 5 seeds
+    python benchmarks/feedback_efficiency.py                 # 2 envs x 5 seeds: 11 arms at 1000 labels, 5 at 500
+    python benchmarks/feedback_efficiency.py --every-budget  # every arm at every budget
     python benchmarks/feedback_efficiency.py --quick --out bench-out/fe-quick
     python benchmarks/feedback_efficiency.py --env walker_walk --arms uniform minmax_kmeans --seeds 5
     python benchmarks/feedback_efficiency.py --reward-batch 0  # BPref's scripts: ten sessions of budget / 10
@@ -41,8 +42,10 @@ Output under --out:
     with its 95% bootstrap CI: (a) minmax k-means at 1000 labels against uniform at 1000, (b) minmax k-means
     at 500 labels against uniform at 1000.
 """
+
 import argparse
 import concurrent.futures
+import csv
 import importlib
 import json
 import multiprocessing
@@ -63,7 +66,15 @@ from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
 
-SELECTORS = ["uniform", "disagreement", "entropy", "kcenter", "extreme_disagreement", "fixed_centroids", "minmax_kmeans"]
+SELECTORS = [
+    "uniform",
+    "disagreement",
+    "entropy",
+    "kcenter",
+    "extreme_disagreement",
+    "fixed_centroids",
+    "minmax_kmeans",
+]
 # arm: (selector, flags of its script). The --ensemble of the benchmark applies where an arm names none.
 ARMS = {
     **{s: (s, {}) for s in SELECTORS[:5]},
@@ -80,6 +91,11 @@ QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_step
 
 
 # ---------------------------------------------------------------------------------------------- data
+def cli(flags: dict) -> list:
+    """A script's command-line flags from {name: value}: --name-with-dashes value."""
+    return [str(x) for name, value in flags.items() for x in (f"--{name.replace('_', '-')}", value)]
+
+
 def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
     """Runs sac_true_reward.py with snapshots (the pre-trained actor and every `steps / snapshots` steps), rolls out
     every snapshot and a random policy. One torch thread, so that pools for several envs can be made in parallel."""
@@ -87,19 +103,23 @@ def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
     sac_out = data_dir / "sac"
     every = size["steps"] // size["snapshots"]
     pretrained = size["seed_steps"] + size["unsup"]
-    cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--env", env_name, "--seed", str(seed),
-           "--num-threads", "1", "--num-seed-steps", str(size["seed_steps"]), "--num-unsup-steps", str(size["unsup"]),
-           "--num-train-steps", str(size["steps"]), "--hidden-dim", str(size["hidden"]), "--batch-size",
-           str(size["batch"]), "--eval-frequency", str(size["steps"]), "--num-eval-episodes", "1",
-           "--snapshot-every", str(every), "--checkpoint-every", str(size["steps"]), "--output-dir", str(sac_out)]
+    flags = dict(
+        env=env_name, seed=seed, num_threads=1, num_seed_steps=size["seed_steps"], num_unsup_steps=size["unsup"]
+    )
+    flags.update(num_train_steps=size["steps"], hidden_dim=size["hidden"], batch_size=size["batch"])
+    flags.update(
+        eval_frequency=size["steps"], num_eval_episodes=1, snapshot_every=every, checkpoint_every=size["steps"]
+    )
+    cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), *cli(flags), "--output-dir", str(sac_out)]
     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
     run_dir = next(sac_out.glob(f"{env_name}/sac_true_reward/feedback0/seed{seed}"))
     env = DMCEnv(env_name, seed + 7)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     snapshots = sorted(run_dir.glob("snapshots/actor_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
-    policies = [("random", None)] + [(f"pretrained_{p.stem}" if p.stem == f"actor_{pretrained}" else p.stem, p)
-                                     for p in snapshots]
+    policies = [("random", None)] + [
+        (f"pretrained_{p.stem}" if p.stem == f"actor_{pretrained}" else p.stem, p) for p in snapshots
+    ]
     inputs, rewards, sources = [], [], []
     for name, path in policies:
         actor = None
@@ -122,10 +142,17 @@ def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
             rewards.append(np.array(r, np.float32))
             sources.append(name)
     data = dict(inputs=np.stack(inputs), rewards=np.stack(rewards), obs_dim=env.obs_dim, act_dim=env.act_dim)
-    provenance = dict(command=cmd, env=env_name, seed=seed, rollout_env_seed=seed + 7,
-                      snapshot_steps=[int(n.split("_")[-1]) for n, _ in policies[1:]], pretrained_step=pretrained,
-                      episodes_per_policy=size["episodes"], sources=sources,
-                      episode_returns=[float(x) for x in data["rewards"].sum(1)])
+    provenance = dict(
+        command=cmd,
+        env=env_name,
+        seed=seed,
+        rollout_env_seed=seed + 7,
+        snapshot_steps=[int(n.split("_")[-1]) for n, _ in policies[1:]],
+        pretrained_step=pretrained,
+        episodes_per_policy=size["episodes"],
+        sources=sources,
+        episode_returns=[float(x) for x in data["rewards"].sum(1)],
+    )
     return data, provenance
 
 
@@ -203,9 +230,12 @@ def metrics(model, test) -> dict:
     y = (t2 > t1)[decided]
     prob = np.clip(1 / (1 + np.exp(-(p2 - p1)[decided])), 1e-7, 1 - 1e-7)
     pred, true = np.concatenate([p1, p2]), np.concatenate([t1, t2])
-    return dict(accuracy=float(((p2 > p1)[decided] == y).mean()), pearson=float(np.corrcoef(pred, true)[0, 1]),
-                spearman=float(np.corrcoef(rank(pred), rank(true))[0, 1]),
-                logloss=float(-(y * np.log(prob) + (1 - y) * np.log(1 - prob)).mean()))
+    return dict(
+        accuracy=float(((p2 > p1)[decided] == y).mean()),
+        pearson=float(np.corrcoef(pred, true)[0, 1]),
+        spearman=float(np.corrcoef(rank(pred), rank(true))[0, 1]),
+        logloss=float(-(y * np.log(prob) + (1 - y) * np.log(1 - prob)).mean()),
+    )
 
 
 def return_gap(queries) -> float:
@@ -225,10 +255,17 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
     selector, flags = ARMS[arm]
     module = importlib.import_module(f"pebble_{selector}")
     sizes = session_sizes(budget, opts.reward_batch)
-    overrides = dict(max_feedback=budget, reward_batch=sizes[0], segment=opts.segment, precision=opts.precision,
-                     teacher_beta=opts.teacher_beta, teacher_gamma=opts.teacher_gamma,
-                     teacher_eps_mistake=opts.teacher_eps_mistake, teacher_eps_skip=opts.teacher_eps_skip,
-                     teacher_eps_equal=opts.teacher_eps_equal)
+    overrides = dict(
+        max_feedback=budget,
+        reward_batch=sizes[0],
+        segment=opts.segment,
+        precision=opts.precision,
+        teacher_beta=opts.teacher_beta,
+        teacher_gamma=opts.teacher_gamma,
+        teacher_eps_mistake=opts.teacher_eps_mistake,
+        teacher_eps_skip=opts.teacher_eps_skip,
+        teacher_eps_equal=opts.teacher_eps_equal,
+    )
     if opts.ensemble != "script":
         overrides["ensemble"] = opts.ensemble
     args = module.resolve(module.Args(env=opts.env_name, **{**overrides, **flags}))
@@ -242,8 +279,9 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
     dim = data["obs_dim"] + data["act_dim"]
     model = module.RewardEnsemble(dim, args, CPU)
     prefs = module.PreferenceBuffer(budget, args.segment, dim, CPU)
-    teacher = Teacher(args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip,
-                      args.teacher_eps_equal)
+    teacher = Teacher(
+        args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal
+    )
     mean_segment_return = float(data["rewards"].sum(1).mean()) * args.segment / data["inputs"].shape[1]
     rows, total, labeled = [], 0, 0
     for session, n in enumerate(sizes):
@@ -258,15 +296,30 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
         prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
         total, labeled = total + n, labeled + len(labels)
         train_acc, epochs = module.train_reward(model, prefs, args, rng)
-        rows.append(dict(session=session + 1, labels_used=total, labels_stored=labeled, train_accuracy=train_acc,
-                         epochs=epochs, **metrics(model, test), diversity=projection.diversity(pair_features(queries)),
-                         return_gap=return_gap(queries), select_time=select_time))
+        rows.append(
+            dict(
+                session=session + 1,
+                labels_used=total,
+                labels_stored=labeled,
+                train_accuracy=train_acc,
+                epochs=epochs,
+                **metrics(model, test),
+                diversity=projection.diversity(pair_features(queries)),
+                return_gap=return_gap(queries),
+                select_time=select_time,
+            )
+        )
     return rows
 
 
 # ---------------------------------------------------------------------------------------------- report
 COLOURS = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728")))
 STYLES = {"pair": "--", "diverse": "-.", "literal": ":"}  # an arm's line: its selector's colour, its flags' dash
+
+
+def in_claims(arm: str) -> bool:
+    """The arms the dissertation's claims compare: uniform and every minmax k-means arm."""
+    return arm == "uniform" or ARMS[arm][0] == "minmax_kmeans"
 
 
 def paired(results: dict, a: tuple, b: tuple) -> str:
@@ -280,13 +333,20 @@ def paired(results: dict, a: tuple, b: tuple) -> str:
 def claims(results: dict, envs) -> list:
     """The dissertation's two claims for every minmax k-means arm, as paired differences (Markdown lines)."""
     arms = sorted({k[1] for k in results if k[1].startswith("minmax_kmeans")}, key=list(ARMS).index)
-    lines = ["### The dissertation's claims", "",
-             "Final held-out accuracy, paired by seed, mean [95% bootstrap CI]; a claim holds where the CI is above 0.",
-             "", "| env | arm | (a) minmax@1000 - uniform@1000 | (b) minmax@500 - uniform@1000 |", "|---|---|---|---|"]
+    lines = [
+        "### The dissertation's claims",
+        "",
+        "Final held-out accuracy, paired by seed, mean [95% bootstrap CI]; a claim holds where the CI is above 0.",
+        "",
+        "| env | arm | (a) minmax@1000 - uniform@1000 | (b) minmax@500 - uniform@1000 |",
+        "|---|---|---|---|",
+    ]
     for env in envs:
         for arm in arms:
-            lines.append(f"| {env} | {arm} | {paired(results, (env, arm, 1000), (env, 'uniform', 1000))} | "
-                         f"{paired(results, (env, arm, 500), (env, 'uniform', 1000))} |")
+            lines.append(
+                f"| {env} | {arm} | {paired(results, (env, arm, 1000), (env, 'uniform', 1000))} | "
+                f"{paired(results, (env, arm, 500), (env, 'uniform', 1000))} |"
+            )
     return lines + [""]
 
 
@@ -304,9 +364,15 @@ def report(results: dict, out: Path, arms, budgets) -> str:
         top = max(budgets)
         ref = results.get((env, "uniform", top))
         target = float(np.mean([rows[-1]["accuracy"] for rows in ref])) if ref else float("nan")
-        lines += [f"### {env}", "", f"Target: uniform's mean accuracy with {top} labels = {target:.3f}.", "",
-                  "| arm | budget | seeds | labels to reach target | final accuracy [95% CI] | vs uniform, paired "
-                  "[95% CI] | Spearman | Pearson | log-loss | diversity | return gap | select time |", "|" + "---|" * 12]
+        lines += [
+            f"### {env}",
+            "",
+            f"Target: uniform's mean accuracy with {top} labels = {target:.3f}.",
+            "",
+            "| arm | budget | seeds | labels to reach target | final accuracy [95% CI] | vs uniform, paired "
+            "[95% CI] | Spearman | Pearson | log-loss | diversity | return gap | select time |",
+            "|" + "---|" * 12,
+        ]
         for j, budget in enumerate(budgets):
             ax = axes[i, j]
             for arm in arms:
@@ -323,13 +389,19 @@ def report(results: dict, out: Path, arms, budgets) -> str:
                 reached = np.flatnonzero(acc.mean(0) >= target)
                 final = acc[:, -1]
                 lo, hi = bootstrap_ci(final, np.mean)
-                col = lambda key: np.mean([rows[-1][key] for rows in seeds])
-                later = lambda key: np.mean([[r[key] for r in rows[1:]] for rows in seeds])  # the arm's own sessions
+                col = {key: np.mean([rows[-1][key] for rows in seeds]) for key in ("spearman", "pearson", "logloss")}
+                # the arm's own sessions (after the common uniform first one)
+                later = {
+                    key: np.mean([[r[key] for r in rows[1:]] for rows in seeds])
+                    for key in ("diversity", "return_gap", "select_time")
+                }
                 vs = "-" if arm == "uniform" else paired(results, (env, arm, budget), (env, "uniform", budget))
-                lines.append(f"| {arm} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
-                             f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {vs} | {col('spearman'):.3f} | "
-                             f"{col('pearson'):.3f} | {col('logloss'):.3f} | {later('diversity'):.1f} | "
-                             f"{later('return_gap'):.1f} | {later('select_time'):.2f} s |")
+                lines.append(
+                    f"| {arm} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
+                    f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {vs} | {col['spearman']:.3f} | "
+                    f"{col['pearson']:.3f} | {col['logloss']:.3f} | {later['diversity']:.1f} | "
+                    f"{later['return_gap']:.1f} | {later['select_time']:.2f} s |"
+                )
             ax.set_title(f"{env}, budget {budget}")
             ax.set_xlabel("labels used")
             ax.set_ylabel("held-out preference accuracy")
@@ -347,27 +419,53 @@ def report(results: dict, out: Path, arms, budgets) -> str:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true",
-                   help="a smoke test: walker only, a small pool, budget 100, 2 seeds, 25-step segments, 300 test "
-                        "pairs, at most 10 reward epochs per session")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke test: walker only, a small pool, budget 100, 2 seeds, 25-step segments, 300 test "
+        "pairs, at most 10 reward epochs per session",
+    )
     p.add_argument("--out", type=Path, default=Path("bench-out/feedback_efficiency"))
     p.add_argument("--data", type=Path, default=ROOT / ".cache" / "feedback_efficiency")
     p.add_argument("--env", nargs="+", default=None, help="envs (default walker_walk quadruped_walk)")
     p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), help="selectors with their flags")
-    p.add_argument("--reward-batch", type=int, default=None,
-                   help="queries per session (default 100, the dissertation's; --quick: 20; 0: budget / 10, BPref's)")
+    p.add_argument(
+        "--reward-batch",
+        type=int,
+        default=None,
+        help="queries per session (default 100, the dissertation's; --quick: 20; 0: budget / 10, BPref's)",
+    )
     p.add_argument("--budgets", nargs="+", type=int, default=None, help="default 500 1000 (quick: 100)")
+    p.add_argument(
+        "--every-budget",
+        action="store_true",
+        help="every arm at every budget; by default every arm runs at the largest budget and, at the smaller ones, "
+        "only the arms the claims compare (uniform and the minmax k-means arms)",
+    )
     p.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 5, quick: 2)")
     p.add_argument("--segment", type=int, default=None, help="segment length (default 50; --quick: 25)")
     p.add_argument("--test-pairs", type=int, default=None, help="held-out pairs (default 1000; --quick: 300)")
-    p.add_argument("--ensemble", choices=["pebble", "diverse", "script"], default="pebble",
-                   help="one ensemble for every arm that names none (default pebble) or each script's own default")
-    p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
-                   help="the scripts' --precision for the reward ensemble; bf16 (default) halves the runtime here, "
-                        "fp32 is the scripts' default (docs/feedback-efficiency.md: both measured)")
-    p.add_argument("--reward-update", type=int, default=0,
-                   help="override the reward-training epochs cap (0: the scripts' 50; --quick: 10)")
+    p.add_argument(
+        "--ensemble",
+        choices=["pebble", "diverse", "script"],
+        default="pebble",
+        help="one ensemble for every arm that names none (default pebble) or each script's own default",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default="bf16",
+        help="the scripts' --precision for the reward ensemble; bf16 (default) halves the runtime here, "
+        "fp32 is the scripts' default (docs/feedback-efficiency.md: both measured)",
+    )
+    p.add_argument(
+        "--reward-update",
+        type=int,
+        default=0,
+        help="override the reward-training epochs cap (0: the scripts' 50; --quick: 10)",
+    )
     p.add_argument("--jobs", type=int, default=2, help="worker processes, one torch thread each")
+    p.add_argument("--report", action="store_true", help="only the tables and figure of the cells finished so far")
     for name, default in (("beta", -1.0), ("gamma", 1.0), ("eps-mistake", 0.0), ("eps-skip", 0.0), ("eps-equal", 0.0)):
         p.add_argument(f"--teacher-{name}", type=float, default=default)
     opts = p.parse_args(argv)
@@ -386,6 +484,51 @@ def parse_args(argv=None) -> argparse.Namespace:
     return opts
 
 
+def grid(opts) -> list:
+    """(env, arm, budget, seed) of every cell: every arm at the largest budget, at the smaller ones only the arms of
+    the claims (all of them with --every-budget); the longest first, so that the workers end together."""
+    cells = [
+        (env, arm, budget, seed)
+        for env in opts.env
+        for budget in opts.budgets
+        for arm in opts.arms
+        if opts.every_budget or budget == max(opts.budgets) or in_claims(arm)
+        for seed in range(opts.seeds)
+    ]
+    return sorted(cells, key=lambda c: (-c[2], c[0] != "quadruped_walk"))  # stable: arms and seeds keep their order
+
+
+def cell_path(out: Path, env: str, arm: str, budget: int, seed: int) -> Path:
+    return out / env / f"{arm}_feedback{budget}_seed{seed}.csv"
+
+
+def number(text: str):
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+def read_cell(path: Path):
+    """The rows of a finished cell's CSV (numbers parsed back), or None."""
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        return [{k: number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def check_out_dir(opts) -> None:
+    """--out keeps the options its cells were run with (options.json): a rerun with others would mix them."""
+    keys = ("quick", "reward_batch", "segment", "test_pairs", "ensemble", "precision", "reward_update", "data")
+    keys += tuple(k for k in vars(opts) if k.startswith("teacher_"))
+    mine = {k: str(getattr(opts, k)) for k in keys}
+    mine["data"] = str(opts.data.resolve())
+    path = opts.out / "options.json"
+    if path.exists() and json.loads(path.read_text()) != mine:
+        raise SystemExit(f"{opts.out} holds cells run with other options ({path}); pass another --out or delete it")
+    path.write_text(json.dumps(mine, indent=2) + "\n")
+
+
 def run_cell(task: tuple) -> tuple:
     """One protocol run in a worker process (one torch thread: workers never fight over cores)."""
     torch.set_num_threads(1)
@@ -400,30 +543,49 @@ def run_cell(task: tuple) -> tuple:
 def main(argv=None) -> int:
     opts = parse_args(argv)
     opts.out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(opts)
     start = time.time()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"  # read by each spawned worker at start: one core each, NumPy's BLAS included
     spawn = multiprocessing.get_context("spawn")
-    missing = [(env, opts.data, opts.quick) for env in opts.env
-               if not (pool_dir(env, opts.data, opts.quick) / "pool.npz").exists()]
-    if missing:
+    missing = [
+        (env, opts.data, opts.quick)
+        for env in opts.env
+        if not (pool_dir(env, opts.data, opts.quick) / "pool.npz").exists()
+    ]
+    if missing and not opts.report:
         with concurrent.futures.ProcessPoolExecutor(min(opts.jobs, len(missing)), mp_context=spawn) as pool:
             list(pool.map(make_pool, missing))
         print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
-    data = {env: load_data(env, opts.data, opts.quick) for env in opts.env}
-    tasks = [(env, arm, budget, seed, data[env], opts) for env in opts.env for budget in opts.budgets
-             for arm in opts.arms for seed in range(opts.seeds)]
-    tasks.sort(key=lambda t: (-t[2], t[0] != "quadruped_walk"))  # longest first (stable): the workers end together
-    results = {}
+    results = {}  # (env, arm, budget) -> {seed: rows}
+    for cell in grid(opts):  # a rerun into the same --out keeps the cells it finished (their CSV files)
+        rows = read_cell(cell_path(opts.out, *cell))
+        if rows:
+            results.setdefault(cell[:3], {})[cell[3]] = rows
+    todo = [cell for cell in grid(opts) if cell[3] not in results.get(cell[:3], {})]
+    print(
+        f"{len(todo) + sum(map(len, results.values()))} cells, {sum(map(len, results.values()))} already in "
+        f"{opts.out}, {len(todo)} to run",
+        file=sys.stderr,
+    )
+    if opts.report:
+        todo = []  # the tables of the finished cells only
+    data = {env: load_data(env, opts.data, opts.quick) for env in {cell[0] for cell in todo}}
+    todo = [(*cell, data[cell[0]], opts) for cell in todo]
     with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=spawn) as pool:
-        for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, tasks):
-            results.setdefault((env, arm, budget), []).append(rows)
-            (opts.out / env).mkdir(exist_ok=True)
-            path = opts.out / env / f"{arm}_feedback{budget}_seed{seed}.csv"
-            path.write_text(",".join(rows[0]) + "\n" + "\n".join(",".join(str(v) for v in r.values()) for r in rows)
-                            + "\n")
-            print(f"{env} {arm} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
-                  f"({time.time() - start:.0f} s so far)", file=sys.stderr)
+        for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, todo):
+            results.setdefault((env, arm, budget), {})[seed] = rows
+            path = cell_path(opts.out, env, arm, budget, seed)
+            path.parent.mkdir(exist_ok=True)
+            text = ",".join(rows[0]) + "\n" + "\n".join(",".join(str(v) for v in r.values()) for r in rows) + "\n"
+            path.with_suffix(".tmp").write_text(text)
+            path.with_suffix(".tmp").replace(path)  # whole or absent: a killed grid resumes cleanly
+            print(
+                f"{env} {arm} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
+                f"({time.time() - start:.0f} s so far)",
+                file=sys.stderr,
+            )
+    results = {cell: [by_seed[k] for k in sorted(by_seed)] for cell, by_seed in results.items()}  # paired by seed
     text = report(results, opts.out, opts.arms, opts.budgets)
     (opts.out / "results.md").write_text(text + "\n")
     print(text)

@@ -1,4 +1,5 @@
 """benchmarks/feedback_efficiency.py: a paired, deterministic protocol over the scripts' own selectors."""
+
 import importlib
 import json
 import subprocess
@@ -34,17 +35,19 @@ def test_every_arm_learns_a_linear_reward_above_90_percent(linear_pool, arm):
     assert acc[-1] > 0.9 and acc[-1] > acc[0], acc
 
 
-@pytest.mark.parametrize("budget,reward_batch,sizes", [(500, 100, [100] * 5), (1000, 100, [100] * 10),
-                                                        (500, 0, [50] * 10), (250, 100, [100, 100, 50]),
-                                                        (50, 100, [50])])
+@pytest.mark.parametrize(
+    "budget,reward_batch,sizes",
+    [(500, 100, [100] * 5), (1000, 100, [100] * 10), (500, 0, [50] * 10), (250, 100, [100, 100, 50]), (50, 100, [50])],
+)
 def test_sessions_follow_the_dissertation_and_bprefs_protocol_is_one_flag_away(budget, reward_batch, sizes):
     assert fe.session_sizes(budget, reward_batch) == sizes
 
 
 def test_default_protocol_is_sessions_of_100(linear_pool):
     assert fe.parse_args([]).reward_batch == 100 and fe.parse_args(["--reward-batch", "0"]).reward_batch == 0
-    rows = fe.protocol("uniform", linear_pool, budget=300, seed=0,
-                       opts=fe.parse_args(["--segment", "10", "--reward-update", "5"]))
+    rows = fe.protocol(
+        "uniform", linear_pool, budget=300, seed=0, opts=fe.parse_args(["--segment", "10", "--reward-update", "5"])
+    )
     assert [r["labels_used"] for r in rows] == [100, 200, 300]
 
 
@@ -52,19 +55,45 @@ def test_arms_pass_their_flags_to_the_scripts(linear_pool, monkeypatch):
     module = importlib.import_module("pebble_minmax_kmeans")
     seen = []
     original = module.select_queries
-    monkeypatch.setattr(module, "select_queries", lambda pool, model, prefs, n, args, rng: seen.append(
-        (args.cluster_features, args.ensemble, model.dropout_when_predicting)) or original(pool, model, prefs, n, args, rng))
+    monkeypatch.setattr(
+        module,
+        "select_queries",
+        lambda pool, model, prefs, n, args, rng: (
+            seen.append((args.cluster_features, args.ensemble, model.dropout_when_predicting))
+            or original(pool, model, prefs, n, args, rng)
+        ),
+    )
     for arm in ("minmax_kmeans", "minmax_kmeans_pair", "minmax_kmeans_diverse", "minmax_kmeans_literal"):
         fe.protocol(arm, linear_pool, budget=20, seed=0, opts=opts())
-    assert seen == [("first", "pebble", False), ("pair", "pebble", False), ("first", "diverse", False),
-                    ("first", "diverse-literal", True)]
+    assert seen == [
+        ("first", "pebble", False),
+        ("pair", "pebble", False),
+        ("first", "diverse", False),
+        ("first", "diverse-literal", True),
+    ]
+
+
+def test_default_grid_runs_every_arm_at_1000_and_the_claims_arms_at_500():
+    cells = fe.grid(fe.parse_args([]))
+    at500 = sorted({arm for _, arm, budget, _ in cells if budget == 500})
+    assert at500 == sorted(
+        ["uniform", "minmax_kmeans", "minmax_kmeans_pair", "minmax_kmeans_diverse", "minmax_kmeans_literal"]
+    )
+    assert {arm for _, arm, budget, _ in cells if budget == 1000} == set(fe.ARMS)
+    assert len(cells) == 2 * 5 * (len(fe.ARMS) + 5) and len(set(cells)) == len(cells)
+    assert [c[2] for c in cells] == sorted((c[2] for c in cells), reverse=True)  # the longest first
+    assert len(fe.grid(fe.parse_args(["--every-budget"]))) == 2 * 5 * 2 * len(fe.ARMS)
 
 
 def test_claims_are_paired_differences_against_uniform_at_1000():
-    rows = lambda accs: [[{"accuracy": a}] for a in accs]
-    results = {("walker_walk", "uniform", 1000): rows([0.80, 0.90, 0.85]),
-               ("walker_walk", "minmax_kmeans", 1000): rows([0.82, 0.93, 0.86]),
-               ("walker_walk", "minmax_kmeans", 500): rows([0.70, 0.80, 0.75])}
+    def rows(accs):
+        return [[{"accuracy": a}] for a in accs]
+
+    results = {
+        ("walker_walk", "uniform", 1000): rows([0.80, 0.90, 0.85]),
+        ("walker_walk", "minmax_kmeans", 1000): rows([0.82, 0.93, 0.86]),
+        ("walker_walk", "minmax_kmeans", 500): rows([0.70, 0.80, 0.75]),
+    }
     text = "\n".join(fe.claims(results, ["walker_walk"]))
     line = next(x for x in text.splitlines() if x.startswith("| walker_walk | minmax_kmeans |"))
     a, b = line.split(" | ")[2:4]
@@ -73,7 +102,10 @@ def test_claims_are_paired_differences_against_uniform_at_1000():
 
 def test_protocol_is_deterministic_and_paired_across_selectors(linear_pool):
     timing = {"select_time"}
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k not in timing} for r in rows]
+
     a = fe.protocol("minmax_kmeans", linear_pool, budget=100, seed=3, opts=opts())
     b = fe.protocol("minmax_kmeans", linear_pool, budget=100, seed=3, opts=opts())
     assert strip(a) == strip(b)
@@ -84,13 +116,23 @@ def test_protocol_is_deterministic_and_paired_across_selectors(linear_pool):
 
 def test_return_gap_is_the_mean_absolute_difference_of_true_segment_returns():
     from types import SimpleNamespace
+
     queries = SimpleNamespace(r1=np.array([[1.0, 2.0], [0.0, 0.5]]), r2=np.array([[0.0, 0.0], [3.0, 1.5]]))
     assert fe.return_gap(queries) == pytest.approx((3.0 + 4.0) / 2)
 
 
 def test_the_benchmark_runs_the_scripts_own_selection_functions(linear_pool, monkeypatch):
-    for name in ("select_queries", "cluster_select", "disagreement", "mean_member_entropy", "extreme_pairs",
-                 "train_reward", "sample_uniform", "pca", "kmeans"):
+    for name in (
+        "select_queries",
+        "cluster_select",
+        "disagreement",
+        "mean_member_entropy",
+        "extreme_pairs",
+        "train_reward",
+        "sample_uniform",
+        "pca",
+        "kmeans",
+    ):
         assert not hasattr(fe, name), f"the benchmark carries its own {name}"
     module = importlib.import_module("pebble_minmax_kmeans")
     calls = []
@@ -102,9 +144,9 @@ def test_the_benchmark_runs_the_scripts_own_selection_functions(linear_pool, mon
 
 def test_quick_mode_end_to_end(tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "feedback_efficiency.py"), "--quick", "--out",
-                           str(out), "--data", str(tmp_path / "data")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=900)
+    command = [sys.executable, str(ROOT / "benchmarks" / "feedback_efficiency.py"), "--quick", "--out", str(out)]
+    command += ["--data", str(tmp_path / "data")]
+    proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     csvs = sorted((out / "walker_walk").glob("*.csv"))
     assert len(csvs) == len(fe.ARMS) * 2 and all(len(p.read_text().splitlines()) == 6 for p in csvs)  # 5 x 20
@@ -118,3 +160,14 @@ def test_quick_mode_end_to_end(tmp_path):
     assert "sac_true_reward.py" in " ".join(provenance["command"]) and provenance["pretrained_step"] == 1500
     assert sorted(set(provenance["sources"])) == ["actor_3000", "pretrained_actor_1500", "random"]
     assert len(provenance["episode_returns"]) == 3 * 2
+    # a rerun into the same --out keeps the finished cells and writes the same tables; other options are refused
+    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0 and f"{len(csvs)} already in" in again.stderr and " 0 to run" in again.stderr
+    assert (out / "results.md").read_text() == table
+    (out / "walker_walk" / "uniform_feedback100_seed1.csv").unlink()  # --report: the finished cells only, runs nothing
+    report = subprocess.run([*command, "--report"], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert report.returncode == 0 and " 1 to run" in report.stderr
+    assert not (out / "walker_walk" / "uniform_feedback100_seed1.csv").exists()
+    assert "| uniform | 100 | 1 |" in (out / "results.md").read_text()
+    other = subprocess.run([*command, "--reward-batch", "10"], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert other.returncode != 0 and "holds cells run with other options" in other.stderr
