@@ -558,11 +558,12 @@ def main(argv=None) -> int:
             list(pool.map(make_pool, missing))
         print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
     results = {}  # (env, arm, budget) -> {seed: rows}
-    for cell in grid(opts):  # a rerun into the same --out keeps the cells it finished (their CSV files)
+    cells = grid(opts)
+    for cell in cells:  # a rerun into the same --out keeps the cells it finished (their CSV files)
         rows = read_cell(cell_path(opts.out, *cell))
         if rows:
             results.setdefault(cell[:3], {})[cell[3]] = rows
-    todo = [cell for cell in grid(opts) if cell[3] not in results.get(cell[:3], {})]
+    todo = [cell for cell in cells if cell[3] not in results.get(cell[:3], {})]
     print(
         f"{len(todo) + sum(map(len, results.values()))} cells, {sum(map(len, results.values()))} already in "
         f"{opts.out}, {len(todo)} to run",
