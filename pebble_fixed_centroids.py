@@ -27,7 +27,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, NamedTuple, Optional
+from typing import Annotated, Literal, NamedTuple, Optional, Union
 
 import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
 import numpy as np
@@ -409,6 +409,14 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
+def to_device(x: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A host array on the training device. On CUDA through pinned memory without blocking: the copy is queued
+    behind the work already on the stream and the host goes on, so an env step costs no round trip but the
+    action's (PyTorch's pinned-memory cache keeps the block until its copy is done)."""
+    x = torch.from_numpy(np.asarray(x))
+    return x.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else x
+
+
 # ----------------------------------------------------------------------------------------------
 # SAC
 # ----------------------------------------------------------------------------------------------
@@ -451,7 +459,7 @@ class SAC:
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
+        x = to_device(obs, self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
         a = torch.tanh(self.actor(x)[0]) if deterministic else self.actor.sample(x)[0]
         return a.clamp(-1, 1)[0].cpu().numpy()
 
@@ -519,19 +527,19 @@ class ReplayBuffer:
         self.reward = torch.zeros((capacity, 1), device=device)
         self.not_done = torch.ones((capacity, 1), device=device)  # DMC: time limits only, always bootstrapped
 
-    def add(self, obs, act, reward: float, next_obs, not_done: float) -> None:
-        i = self.idx
-        self.obs[i] = torch.as_tensor(obs)
-        self.act[i] = torch.as_tensor(act)
+    def add(self, obs, act, reward, next_obs, not_done: float) -> None:
+        """One transition; reward a float or a device tensor (r_hat: written on the device, never read back)."""
+        i, o, a = self.idx, self.obs.shape[1], self.act.shape[1]
+        row = to_device(np.concatenate([obs, act, next_obs]), self.device)  # one upload per step
+        self.obs[i], self.act[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a :]
         self.reward[i] = reward
-        self.next_obs[i] = torch.as_tensor(next_obs)
         self.not_done[i] = not_done
         self.idx = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, batch: int, rng: np.random.Generator):
         """Uniform with replacement over every stored transition."""
-        i = torch.from_numpy(rng.integers(0, self.size, size=batch)).to(self.device)
+        i = to_device(rng.integers(0, self.size, size=batch), self.device)
         return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
 
     def state_dict(self) -> dict:
@@ -1148,7 +1156,7 @@ class Progress:
     episode_step: int = 0
     done: bool = True
     obs: Optional[np.ndarray] = None  # the observation the next action is chosen from
-    episode_reward: float = 0.0  # sum of r_hat over the episode, as predicted when each step was taken
+    episode_reward: Union[float, torch.Tensor] = 0.0  # sum of r_hat over the episode, as each step predicted it
     true_episode_reward: float = 0.0
     recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
     total_feedback: int = 0
@@ -1160,7 +1168,7 @@ class Progress:
     elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
 
     def state_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return dict(dataclasses.asdict(self), episode_reward=float(self.episode_reward))
 
     def load_state_dict(self, state: dict) -> None:
         vars(self).update(state)
@@ -1317,9 +1325,9 @@ def main(args: Args) -> dict:
                 metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), update_target))
 
         next_obs, reward, progress.done = env.step(action)
-        sa = torch.as_tensor(np.concatenate([progress.obs, action]), device=device)
-        reward_hat = reward_model.predict(sa.unsqueeze(0)).item()
-        progress.episode_reward += reward_hat
+        sa = to_device(np.concatenate([progress.obs, action]), device)
+        reward_hat = reward_model.predict(sa.unsqueeze(0))[0]  # stays on the device: no host round trip per step
+        progress.episode_reward += reward_hat.double()  # a device tensor, read once per episode (log_episode)
         progress.true_episode_reward += reward
         pool.add(progress.obs, action, reward, progress.done)
         buffer.add(progress.obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
@@ -1452,7 +1460,7 @@ def log_episode(
         row.update(
             step=progress.step,
             episode=progress.episode,
-            episode_reward=progress.episode_reward,
+            episode_reward=float(progress.episode_reward),
             true_episode_reward=progress.true_episode_reward,
             total_feedback=progress.total_feedback,
             labeled_feedback=progress.labeled_feedback,

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from conftest import SMALL_FLAGS, read_csv, run_script
+from conftest import SAC_FLAGS, SMALL_FLAGS, read_csv, run_script
 
 BPREF_TRAIN_COLUMNS = {
     "actor_entropy",
@@ -109,11 +109,7 @@ def test_every_option_path_runs_on_quadruped(tmp_path):
 
 
 def test_sac_true_reward_runs_on_the_same_schedule(tmp_path, small_runs):
-    flags = [f for f in SMALL_FLAGS]
-    for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):  # no feedback flags
-        i = flags.index(flag)
-        del flags[i : i + 2]
-    run_script("sac_true_reward.py", "--env", "walker_walk", "--seed", "7", *flags, "--output-dir", str(tmp_path))
+    run_script("sac_true_reward.py", "--env", "walker_walk", "--seed", "7", *SAC_FLAGS, "--output-dir", str(tmp_path))
     run = tmp_path / "walker_walk" / "sac_true_reward" / "feedback0" / "seed7"
     assert {p.name for p in run.iterdir()} == {p.name for p in small_runs[0].iterdir()} - {"sessions.csv"}
     train, evals = read_csv(run / "train.csv"), read_csv(run / "eval.csv")

@@ -10,7 +10,7 @@ import time
 import torch
 
 from common.checkpoint import EXIT_PREEMPTED
-from conftest import ROOT, SMALL_FLAGS, read_csv, run_script
+from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS, read_csv, run_script
 from test_end_to_end import strip_timing
 
 RUN = ("walker_walk", "pebble_uniform", "feedback30", "seed7")
@@ -184,11 +184,7 @@ def test_an_unreadable_checkpoint_without_a_previous_one_says_what_to_do(small_r
 
 
 def test_sac_true_reward_resumes_exactly_too(tmp_path):
-    flags = list(SMALL_FLAGS)
-    for flag in ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update"):
-        i = flags.index(flag)
-        del flags[i : i + 2]
-    cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--seed", "3", *flags, "--checkpoint-every", "300"]
+    cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--seed", "3", *SAC_FLAGS, "--checkpoint-every", "300"]
     subprocess.run(
         [*cmd, "--output-dir", str(tmp_path / "a"), "--keep-checkpoints"], cwd=ROOT, check=True, capture_output=True
     )
