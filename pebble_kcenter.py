@@ -137,6 +137,11 @@ class Args:
     """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
+    compile: bool = False
+    """torch.compile the SAC update, the actor's acting path and the reward ensemble's forward (the same numbers
+    as eager within float rounding; docs/speed.md measures what it gains)"""
+    cudagraphs: bool = False
+    """with --compile on CUDA: also capture the compiled SAC update in CUDA graphs (reduce-overhead)"""
     # Algorithm specific arguments
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
@@ -267,6 +272,8 @@ def validate(args: Args, episode_length: int) -> None:
     ):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
+        raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
     for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
@@ -383,6 +390,15 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
+def compiled(fn, args: Args, **options):
+    """fn through torch.compile with --compile, else fn itself. Random draws stay eager's (fallback_random): a
+    compiled run samples what an eager run samples and differs from it by float rounding only."""
+    if not args.compile:
+        return fn
+    torch._inductor.config.fallback_random = True
+    return torch.compile(fn, **options)
+
+
 def to_device(x: np.ndarray, device: torch.device) -> torch.Tensor:
     """A host array on the training device. On CUDA through pinned memory without blocking: the copy is queued
     behind the work already on the stream and the host goes on, so an env step costs no round trip but the
@@ -406,6 +422,11 @@ class SAC:
         self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
         self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+        # --compile: the losses' forward and backward (the fused optimiser steps stay as they are) and the policy
+        mode = "reduce-overhead" if args.cudagraphs else None  # CUDA graphs of the compiled losses
+        self.critic_loss = compiled(self.critic_loss, args, mode=mode)
+        self.actor_loss = compiled(self.actor_loss, args, mode=mode)
+        self.policy = compiled(self.policy, args)
 
     def reset_critic(self) -> None:
         """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
@@ -434,8 +455,12 @@ class SAC:
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         x = to_device(obs, self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
-        a = torch.tanh(self.actor(x)[0]) if deterministic else self.actor.sample(x)[0]
-        return a.clamp(-1, 1)[0].cpu().numpy()
+        return self.policy(x, deterministic)[0].cpu().numpy()
+
+    def policy(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """The action of each row: tanh(mu(s)), or a sample of pi(.|s); clamped to [-1, 1]."""
+        a = torch.tanh(self.actor(obs)[0]) if deterministic else self.actor.sample(obs)[0]
+        return a.clamp(-1, 1)
 
     @torch.no_grad()
     def target_value(self, reward, next_obs, not_done):
@@ -446,22 +471,30 @@ class SAC:
         v = torch.min(tq1, tq2) - self.log_alpha.exp() * next_logp
         return reward + self.args.discount * not_done * v
 
-    def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
-        """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
+    def critic_loss(self, obs, act, reward, next_obs, not_done) -> torch.Tensor:
+        """Both heads' squared error to the target y."""
         target = self.target_value(reward, next_obs, not_done)
         with self.autocast:
             q1, q2 = self.critic(obs, act)
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        return F.mse_loss(q1, target) + F.mse_loss(q2, target)
+
+    def actor_loss(self, obs) -> tuple:
+        """mean(alpha * log pi(a|s) - min(Q1, Q2)(s, a)), a ~ pi(.|s) reparameterised; also log pi and alpha."""
+        with self.autocast:
+            new_act, logp = self.actor.sample(obs)
+            pq1, pq2 = self.critic(obs, new_act)
+        alpha = self.log_alpha.exp().detach()
+        return (alpha * logp - torch.min(pq1, pq2)).mean(), logp, alpha
+
+    def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
+        """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
+        critic_loss = self.critic_loss(obs, act, reward, next_obs, not_done)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
         self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
-        with self.autocast:
-            new_act, logp = self.actor.sample(obs)
-            pq1, pq2 = self.critic(obs, new_act)
-        alpha = self.log_alpha.exp().detach()
-        actor_loss = (alpha * logp - torch.min(pq1, pq2)).mean()
+        actor_loss, logp, alpha = self.actor_loss(obs)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -655,6 +688,7 @@ class RewardEnsemble(nn.Module):
         self.dropout_when_predicting = args.ensemble == "diverse-literal"
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
         self.opt = torch.optim.Adam(self.parameters(), lr=args.reward_lr)
+        self.member_rewards = compiled(self.member_rewards, args, dynamic=True)  # batches of any size
 
     def member_rewards(self, x: torch.Tensor) -> torch.Tensor:
         """Per-member reward of each (s, a) row: shape (E, *x.shape[:-1])."""

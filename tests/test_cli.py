@@ -169,6 +169,8 @@ SAC_TOO = [  # flags sac_true_reward.py has as well
     (["--seed", "-1"], "--seed must be in [0, "),
     (["--seed", str(2**32)], "--seed must be in [0, "),
     (["--replay-buffer-capacity", "999"], "--replay-buffer-capacity 999 is smaller than one episode (1000 steps)"),
+    (["--cudagraphs"], "--cudagraphs needs --compile and a CUDA device"),
+    (["--compile", "--cudagraphs", "--no-cuda"], "--cudagraphs needs --compile and a CUDA device"),
 ]
 BAD += SAC_TOO
 CLUSTERING_BAD = [
