@@ -1120,7 +1120,7 @@ def main(args: Args) -> dict:
     parts.update(reward_model=reward_model, reward_opt=reward_model.opt, prefs=prefs, pool=pool, teacher=teacher)
     parts.update(env=env, eval_env=eval_env)
     if saved is not None:
-        checkpoint.restore(parts, rngs, saved)  # a resumed run continues bit for bit
+        resume_parts(parts, rngs, saved)  # a resumed run continues bit for bit
     logger, console = open_logs(args, run_dir, progress, saved, LOG_TABLES, args.max_feedback)
     stop = checkpoint.catch_stop_signals()  # SIGTERM, SIGINT, SIGUSR1: checkpoint at the next step, then exit
     episode_start = time.time()
@@ -1272,6 +1272,13 @@ def open_run_dir(args, run_dir: Path, plan: str, config: dict) -> Optional[dict]
         fail(f"cannot create run directory {run_dir}: {err.strerror}")
     write_json(run_dir / "config.json", config)
     return None
+
+
+def resume_parts(parts: dict, rngs: dict, saved: dict) -> None:
+    try:
+        checkpoint.restore(parts, rngs, saved)
+    except ValueError as err:
+        fail(f"cannot resume: {err}")
 
 
 def open_logs(args, run_dir: Path, progress: Progress, saved: Optional[dict], tables: dict, max_feedback: int) -> tuple:

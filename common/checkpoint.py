@@ -42,7 +42,15 @@ def snapshot(parts: dict, generators: dict, log_rows: dict) -> dict:
 
 
 def restore(parts: dict, generators: dict, state: dict) -> None:
-    """The inverse of snapshot: a restored run continues bit for bit."""
+    """The inverse of snapshot: a restored run continues bit for bit. Raises ValueError, before changing anything,
+    for a checkpoint that lacks what a part saves (one written by another version of the code)."""
+    for name, part in parts.items():
+        missing = sorted(set(part.state_dict()) - set(state.get(name, {})))
+        if name not in state or missing:
+            raise ValueError(
+                f"the checkpoint's {name!r} lacks {', '.join(missing) or 'everything'} (written by another version of "
+                f"the script?): resume it with the version that wrote it, or pass --overwrite to start the run over"
+            )
     for name, part in parts.items():
         part.load_state_dict(state[name])
     set_rng_state(state["rng"], generators)

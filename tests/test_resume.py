@@ -183,6 +183,21 @@ def test_an_unreadable_checkpoint_without_a_previous_one_says_what_to_do(small_r
     assert (run / "eval.csv").read_text() == (small_runs[0] / "eval.csv").read_text()  # nothing touched
 
 
+def test_a_checkpoint_of_another_code_version_is_refused_in_one_line(tmp_path):
+    run = tmp_path.joinpath(*RUN)
+    status, _ = interrupt(tmp_path, signal.SIGTERM, 0.0, once=run / "checkpoint.pt")
+    assert status == EXIT_PREEMPTED
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    del state["progress"]["obs"]  # as a version that kept the observation elsewhere wrote it
+    torch.save(state, run / "checkpoint.pt")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    proc = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1, err
+    assert "cannot resume: the checkpoint's 'progress' lacks obs" in err[0] and "--overwrite" in err[0]
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # nothing touched
+
+
 def test_sac_true_reward_resumes_exactly_too(tmp_path):
     cmd = [sys.executable, str(ROOT / "sac_true_reward.py"), "--seed", "3", *SAC_FLAGS, "--checkpoint-every", "300"]
     subprocess.run(
