@@ -28,9 +28,10 @@ def check_writable(path: Path) -> None:
         raise ValueError(f"cannot create output directory {path}: {probe} is not writable")
 
 
-# Flags that do not change a run's results: not part of its identity, free to change between a run and its resume
-# (another core count, a moved output directory, a longer checkpoint interval).
+# Flags that do not change what a run computes: not part of its identity, free to change between a run and its
+# resume (another core count, a moved output directory, a longer checkpoint interval, a GPU run resumed on a CPU).
 IGNORED_FLAGS = (
+    "cuda",
     "resume",
     "overwrite",
     "checkpoint_every",

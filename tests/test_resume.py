@@ -138,7 +138,7 @@ def test_a_run_with_other_flags_is_never_resumed_into(small_runs):
 
 
 def test_settings_that_do_not_change_results_are_not_part_of_a_runs_identity(small_runs, tmp_path):
-    """Threads, checkpoint interval, progress lines, keep-checkpoints, resume mode and a moved output dir."""
+    """Threads, checkpoint interval, progress lines, keep-checkpoints, the device and a moved output dir."""
     moved = tmp_path / "moved"
     shutil.copytree(small_runs[0].parents[3], moved)
     proc = run_script(
@@ -157,6 +157,7 @@ def test_settings_that_do_not_change_results_are_not_part_of_a_runs_identity(sma
         "--progress-every",
         "5",
         "--keep-checkpoints",
+        "--no-cuda",
     )
     assert "holds a finished run (DONE); nothing to do" in proc.stderr
 
