@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, NamedTuple, Optional, Union
+from typing import Annotated, Literal, NamedTuple, Optional, Tuple, Union
 
 import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
 import numpy as np
@@ -29,8 +29,18 @@ import tyro
 
 from common import checkpoint
 from common.env import DMCEnv
-from common.logger import Console, RunLogger
-from common.rundir import DONE, check_flags, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
+from common.human import Labeller, LabelStore
+from common.logger import Console, RunLogger, write_mp4
+from common.rundir import (
+    DONE,
+    KEPT_ON_RESTART,
+    check_flags,
+    create_run_dir,
+    plan_run_dir,
+    run_dir_for,
+    save_torch,
+    write_json,
+)
 from common.seeding import seed_everything
 from common.teacher import EQUAL, Teacher
 
@@ -132,6 +142,22 @@ class Args:
     """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
+    teacher: Literal["oracle", "human", "replay"] = "oracle"
+    """who answers the queries: the simulated B-Pref teacher (the --teacher-* flags), a person in the browser
+    page this run serves (docs/human-labelling.md), or the answers stored in --labels"""
+    labels: str = ""
+    """--teacher replay: the label store (an earlier run's labels.jsonl) that answers this run's queries"""
+    preload_labels: Tuple[str, ...] = ()
+    """label stores whose labelled pairs start the preference buffer (a reusable preference data set)"""
+    show_queries: bool = False
+    """with --teacher oracle: render each session's clips, serve the page and store the oracle's answers as a
+    person's would be, without waiting"""
+    label_host: str = "127.0.0.1"
+    """address the labelling page binds (a cluster node's page is reached by SSH port forwarding)"""
+    label_port: int = 0
+    """port of the labelling page (0: a free one; the URL is printed)"""
+    capture_video: bool = False
+    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF to TensorBoard)"""
     compile: bool = False
     """torch.compile the SAC update, the actor's acting path and the reward ensemble's forward (the same numbers
     as eager within float rounding; docs/speed.md measures what it gains)"""
@@ -310,6 +336,15 @@ def validate(args: Args, episode_length: int) -> None:
         )
     if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
         raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+    if (args.teacher == "replay") != bool(args.labels):
+        raise ValueError("--teacher replay needs --labels PATH, and --labels needs --teacher replay")
+    for path in ((args.labels,) if args.labels else ()) + args.preload_labels:
+        if not Path(path).is_file():
+            raise ValueError(f"label store {path} does not exist")
+    if args.show_queries and args.teacher != "oracle":
+        raise ValueError("--show-queries shows the oracle's labelling; --teacher human shows every query anyway")
+    if not 0 <= args.label_port <= 65535:
+        raise ValueError(f"--label-port must be in [0, 65535], got {args.label_port}")
     validate_selection(args)  # the variant's own flags (its query-selection region)
 
 
@@ -800,21 +835,25 @@ def reward_correlation(model: RewardEnsemble, pool: "QueryPool", chunk: int = 10
 
 
 class QueryPool:
-    """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,)."""
+    """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,); with state_dim,
+    also MuJoCo's state at each step (T, state_dim), from which the clips a person labels are rendered."""
 
-    def __init__(self, max_episodes: int, episode_length: int, obs_dim: int, act_dim: int):
+    def __init__(self, max_episodes: int, episode_length: int, obs_dim: int, act_dim: int, state_dim: int = 0):
         self.slots = max_episodes + 1  # one more slot for the episode in progress
         self.inputs = np.zeros((self.slots, episode_length, obs_dim + act_dim), dtype=np.float32)
         self.rewards = np.zeros((self.slots, episode_length), dtype=np.float32)
+        self.states = np.zeros((self.slots, episode_length, state_dim))
         self.obs_dim = obs_dim
         self.slot = 0  # the episode in progress
         self.t = 0  # its next step
         self.complete = 0  # complete episodes stored
 
-    def add(self, obs, act, reward: float, done: bool) -> None:
+    def add(self, obs, act, reward: float, done: bool, state=None) -> None:
         self.inputs[self.slot, self.t, : self.obs_dim] = obs
         self.inputs[self.slot, self.t, self.obs_dim :] = act
         self.rewards[self.slot, self.t] = reward
+        if self.states.shape[2]:
+            self.states[self.slot, self.t] = state
         self.t += 1
         if done:
             if self.t != self.inputs.shape[1]:
@@ -825,12 +864,13 @@ class QueryPool:
     def state_dict(self) -> dict:
         """Only the slots written so far (they fill in order until the ring wraps)."""
         used = min(self.complete + 1, self.slots)
-        return dict(vars(self), inputs=self.inputs[:used], rewards=self.rewards[:used])
+        return dict(vars(self), inputs=self.inputs[:used], rewards=self.rewards[:used], states=self.states[:used])
 
     def load_state_dict(self, state: dict) -> None:
         state = dict(state)
         used = len(state["inputs"])
         self.inputs[:used], self.rewards[:used] = state.pop("inputs"), state.pop("rewards")
+        self.states[:used] = state.pop("states")
         vars(self).update(state)
 
     def episodes(self) -> np.ndarray:
@@ -843,6 +883,8 @@ class Queries(NamedTuple):
     sa2: np.ndarray
     r1: np.ndarray  # (n, H) true rewards, seen by the teacher only
     r2: np.ndarray
+    at1: np.ndarray  # (n, 2) where segment 1 is in the pool: episode slot, first step (to render it)
+    at2: np.ndarray
 
 
 def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
@@ -858,6 +900,8 @@ def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
         pool.inputs[ep2[:, None], t2],
         pool.rewards[ep1[:, None], t1],
         pool.rewards[ep2[:, None], t2],
+        np.stack([ep1, t1[:, 0]], 1),
+        np.stack([ep2, t2[:, 0]], 1),
     )
 
 
@@ -996,11 +1040,13 @@ def feedback_session(
     reward_model: RewardEnsemble,
     prefs: PreferenceBuffer,
     teacher: Teacher,
+    labeller: Labeller,
     args: Args,
     rng,
 ) -> dict:
-    """Selects a session's queries (the first session uniformly, BPref), has the teacher label them and trains the
-    reward ensemble on every label so far. Returns the session's row of sessions.csv; the loop relabels the buffer."""
+    """Selects a session's queries (the first session uniformly, BPref), has them labelled (the simulated teacher, a
+    person or a label store: the labeller) and trains the reward ensemble on every label so far. Returns the
+    session's row of sessions.csv; the loop relabels the buffer."""
     first = progress.sessions == 0
     n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - progress.total_feedback)
     mean_segment_return = np.mean(progress.recent_true_returns) * args.segment / pool.inputs.shape[1]
@@ -1008,7 +1054,7 @@ def feedback_session(
     t0 = time.time()
     queries = sample_uniform(pool, n, args, rng) if first else select_queries(pool, reward_model, prefs, n, args, rng)
     t1 = time.time()
-    kept, labels = teacher.label(queries.r1, queries.r2, rng)
+    kept, labels = labeller.label(queries, pool, progress.sessions + 1, progress.step, teacher, rng)
     prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
     progress.total_feedback += n
     progress.labeled_feedback += len(labels)
@@ -1030,16 +1076,19 @@ def feedback_session(
     )
 
 
-def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
-    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu)."""
-    returns = []
-    for _ in range(episodes):
+def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
+    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu), and the
+    first episode's frames with `video` (else None)."""
+    returns, frames = [], [] if video else None
+    for episode in range(episodes):
         obs, done, total = env.reset(), False, 0.0
         while not done:
+            if video and episode == 0:
+                frames.append(env.render())  # rendering reads the state only: the returns are the same
             obs, reward, done = env.step(agent.act(obs, deterministic=True))
             total += reward
         returns.append(total)
-    return float(np.mean(returns)), float(np.std(returns))
+    return float(np.mean(returns)), float(np.std(returns)), None if frames is None else np.stack(frames)
 
 
 def main(args: Args) -> dict:
@@ -1056,8 +1105,11 @@ def main(args: Args) -> dict:
     buffer = ReplayBuffer(args.replay_buffer_capacity, env.obs_dim, env.act_dim, device)
     entropy_stats = RunningStd(device, args.bpref_quirks)  # normalises the k-NN state-entropy reward
     reward_model = RewardEnsemble(env.obs_dim + env.act_dim, args, device)
-    prefs = PreferenceBuffer(args.max_feedback, args.segment, env.obs_dim + env.act_dim, device)
-    pool = QueryPool(100, env.episode_length, env.obs_dim, env.act_dim)  # the episodes queries are drawn from
+    preload = load_preload(args, env)  # labelled pairs of earlier runs (--preload-labels), or None
+    size = args.max_feedback + (0 if preload is None else len(preload[2]))
+    prefs = PreferenceBuffer(size, args.segment, env.obs_dim + env.act_dim, device)
+    renders = args.teacher == "human" or args.show_queries  # the pool keeps MuJoCo's states for the clips
+    pool = QueryPool(100, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0)
     teacher = Teacher(
         args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal
     )
@@ -1069,8 +1121,21 @@ def main(args: Args) -> dict:
     parts.update(env=env, eval_env=eval_env)
     if saved is not None:
         resume_parts(parts, rngs, saved)  # a resumed run continues bit for bit
+    elif preload is not None:
+        prefs.add(*preload)
     logger, console = open_logs(args, run_dir, progress, saved, LOG_TABLES, args.max_feedback)
     stop = checkpoint.catch_stop_signals()  # SIGTERM, SIGINT, SIGUSR1: checkpoint at the next step, then exit
+    labeller = Labeller(
+        args.teacher,
+        run_dir,
+        args.env,
+        args.seed,
+        args.show_queries,
+        args.label_host,
+        args.label_port,
+        stop,
+        args.labels or None,
+    )
     episode_start = time.time()
     unsup_end = args.num_seed_steps + args.num_unsup_steps  # the first feedback session
 
@@ -1096,7 +1161,9 @@ def main(args: Args) -> dict:
             ):
                 # learn the reward from a feedback session: the first one right after pre-training, then one
                 # every num_interact steps until the budget is spent
-                session = feedback_session(progress, pool, reward_model, prefs, teacher, args, rngs["queries"])
+                session = feedback_session(
+                    progress, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]
+                )
                 # relabel the replay buffer with the new reward
                 t = time.time()
                 buffer.relabel(reward_model)
@@ -1120,7 +1187,7 @@ def main(args: Args) -> dict:
         reward_hat = reward_model.predict(sa.unsqueeze(0))[0]  # stays on the device: no host round trip per step
         progress.episode_reward += reward_hat.double()  # a device tensor, read once per episode (log_episode)
         progress.true_episode_reward += reward
-        pool.add(progress.obs, action, reward, progress.done)
+        pool.add(progress.obs, action, reward, progress.done, env.previous_state)
         buffer.add(progress.obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
         progress.obs = next_obs
         progress.step += 1
@@ -1132,7 +1199,7 @@ def main(args: Args) -> dict:
             log_episode(logger, progress, metrics, agent, args, time.time() - episode_start)
             progress.recent_true_returns = (progress.recent_true_returns + [progress.true_episode_reward])[-10:]
             if progress.step // args.eval_frequency > (progress.step - progress.episode_step) // args.eval_frequency:
-                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes)
+                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
         if stop or (progress.step % args.checkpoint_every == 0 and progress.step < args.num_train_steps):
             save_checkpoint(run_dir, parts, rngs, logger)
             if stop:
@@ -1141,8 +1208,9 @@ def main(args: Args) -> dict:
     console.close()
     if progress.last_eval_step != progress.step:
         # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
-        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes)
+        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
     save_checkpoint(run_dir, parts, rngs, logger)
+    labeller.close()
     return finish(
         run_dir, args.keep_checkpoints, logger, progress, dict(agent.networks(), reward_model=reward_model.state_dict())
     )
@@ -1215,11 +1283,27 @@ def open_run_dir(args, run_dir: Path, plan: str, config: dict) -> Optional[dict]
     if plan == "restart":
         print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
     try:
-        create_run_dir(run_dir, clear=plan == "restart" or args.overwrite)
+        create_run_dir(
+            run_dir, clear=plan == "restart" or args.overwrite, keep=KEPT_ON_RESTART if plan == "restart" else ()
+        )
     except OSError as err:
         fail(f"cannot create run directory {run_dir}: {err.strerror}")
     write_json(run_dir / "config.json", config)
     return None
+
+
+def load_preload(args: Args, env: DMCEnv):
+    """The labelled pairs of the --preload-labels stores (sa1, sa2, labels), checked against this run's segment
+    length and sizes; None without any."""
+    stores = [LabelStore(Path(path)) for path in args.preload_labels]
+    pairs = [pairs for pairs in (store.pairs() for store in stores) if pairs is not None]
+    if not pairs:
+        return None
+    sa1, sa2, labels = (np.concatenate(parts) for parts in zip(*pairs))
+    shape = (args.segment, env.obs_dim + env.act_dim)
+    if sa1.shape[1:] != shape:
+        fail(f"--preload-labels holds segments of shape {sa1.shape[1:]}; this run's are {shape}")
+    return sa1, sa2, labels
 
 
 def resume_parts(parts: dict, rngs: dict, saved: dict) -> None:
@@ -1270,9 +1354,13 @@ def log_episode(
 
 
 def evaluate_and_log(
-    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int
+    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int, video: bool
 ) -> None:
-    mean, std = evaluate(env, agent, episodes)
+    mean, std, frames = evaluate(env, agent, episodes, video)
+    if frames is not None:
+        (logger.run_dir / "videos").mkdir(exist_ok=True)
+        write_mp4(logger.run_dir / "videos" / f"eval_step{progress.step}.mp4", frames, 30)
+        logger.video("eval/video", frames, progress.step)
     progress.last_eval, progress.last_eval_step = mean, progress.step
     logger.log(
         "eval",

@@ -33,8 +33,17 @@ import tyro
 
 from common import checkpoint
 from common.env import DMCEnv
-from common.logger import Console, RunLogger
-from common.rundir import DONE, check_flags, create_run_dir, plan_run_dir, run_dir_for, save_torch, write_json
+from common.logger import Console, RunLogger, write_mp4
+from common.rundir import (
+    DONE,
+    KEPT_ON_RESTART,
+    check_flags,
+    create_run_dir,
+    plan_run_dir,
+    run_dir_for,
+    save_torch,
+    write_json,
+)
 from common.seeding import seed_everything
 
 
@@ -102,6 +111,8 @@ class Args:
     """also save the actor as snapshots/actor_{step}.pt every this many steps and at the end of
     pre-training (0: never), e.g. for a pool of episodes of mixed quality
     (benchmarks/feedback_efficiency.py)"""
+    capture_video: bool = False
+    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF to TensorBoard)"""
     compile: bool = False
     """torch.compile the SAC update, the actor's acting path (the same numbers
     as eager within float rounding; docs/speed.md measures what it gains)"""
@@ -616,16 +627,19 @@ class UpdateMetrics:
         self.values.update({k: list(v.to(self.device)) for k, v in state.items()})
 
 
-def evaluate(env: DMCEnv, agent: SAC, episodes: int) -> tuple:
-    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu)."""
-    returns = []
-    for _ in range(episodes):
+def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
+    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu), and the
+    first episode's frames with `video` (else None)."""
+    returns, frames = [], [] if video else None
+    for episode in range(episodes):
         obs, done, total = env.reset(), False, 0.0
         while not done:
+            if video and episode == 0:
+                frames.append(env.render())  # rendering reads the state only: the returns are the same
             obs, reward, done = env.step(agent.act(obs, deterministic=True))
             total += reward
         returns.append(total)
-    return float(np.mean(returns)), float(np.std(returns))
+    return float(np.mean(returns)), float(np.std(returns)), None if frames is None else np.stack(frames)
 
 
 def main(args: Args) -> dict:
@@ -698,7 +712,7 @@ def main(args: Args) -> dict:
         if progress.done:
             log_episode(logger, progress, metrics, agent, args, time.time() - episode_start)
             if progress.step // args.eval_frequency > (progress.step - progress.episode_step) // args.eval_frequency:
-                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes)
+                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
         if args.snapshot_every and (progress.step % args.snapshot_every == 0 or progress.step == reset_step):
             (run_dir / "snapshots").mkdir(exist_ok=True)
             save_torch(run_dir / "snapshots" / f"actor_{progress.step}.pt", agent.actor.state_dict())
@@ -710,7 +724,7 @@ def main(args: Args) -> dict:
     console.close()
     if progress.last_eval_step != progress.step:
         # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
-        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes)
+        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
     save_checkpoint(run_dir, parts, rngs, logger)
     return finish(run_dir, args.keep_checkpoints, logger, progress, agent.networks())
 
@@ -770,7 +784,9 @@ def open_run_dir(args, run_dir: Path, plan: str, config: dict) -> Optional[dict]
     if plan == "restart":
         print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
     try:
-        create_run_dir(run_dir, clear=plan == "restart" or args.overwrite)
+        create_run_dir(
+            run_dir, clear=plan == "restart" or args.overwrite, keep=KEPT_ON_RESTART if plan == "restart" else ()
+        )
     except OSError as err:
         fail(f"cannot create run directory {run_dir}: {err.strerror}")
     write_json(run_dir / "config.json", config)
@@ -825,9 +841,13 @@ def log_episode(
 
 
 def evaluate_and_log(
-    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int
+    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int, video: bool
 ) -> None:
-    mean, std = evaluate(env, agent, episodes)
+    mean, std, frames = evaluate(env, agent, episodes, video)
+    if frames is not None:
+        (logger.run_dir / "videos").mkdir(exist_ok=True)
+        write_mp4(logger.run_dir / "videos" / f"eval_step{progress.step}.mp4", frames, 30)
+        logger.video("eval/video", frames, progress.step)
     progress.last_eval, progress.last_eval_step = mean, progress.step
     logger.log(
         "eval",

@@ -1,13 +1,16 @@
 """Tiny helpers shared by the PEBBLE scripts: environment, seeding, teacher, logging, run-directory I/O.
 
 Algorithm code (SAC, pre-training, reward model, query selection, the loop) lives in the scripts.
-Importing this package sets two environment variables that must be set before torch and
+Importing this package sets environment variables that must be set before torch and
 dm_control are imported (a user's own values win):
-  MUJOCO_GL=disable      no rendering (import of dm_control.suite otherwise looks for a display)
+  MUJOCO_GL=disable      no rendering (import of dm_control.suite otherwise looks for a display); egl for a run
+                         that renders (--teacher human, --show-queries, --capture-video)
+  CUBLAS_WORKSPACE_CONFIG  deterministic cuBLAS kernels on a GPU
   MKL_CBWR=AVX512        bitwise-reproducible multi-threaded fp32 MKL kernels on AVX-512 CPUs (same speed)
 """
 
 import os
+import sys
 
 
 def _cpu_has(flag: str) -> bool:
@@ -18,6 +21,10 @@ def _cpu_has(flag: str) -> bool:
         return False
 
 
+RENDERS = ("--teacher=human", "--show-queries", "--capture-video")  # flags of a run that renders frames
+_argv = " ".join(sys.argv[1:]).replace("--teacher human", "--teacher=human")
+if any(flag in _argv.split() for flag in RENDERS) and os.environ.get("MUJOCO_GL", "disable") == "disable":
+    os.environ["MUJOCO_GL"] = "egl"  # a run that renders (a parent's 'disable', e.g. pytest's, gives way)
 os.environ.setdefault("MUJOCO_GL", "disable")
 if _cpu_has("avx512f"):
     os.environ.setdefault("MKL_CBWR", "AVX512")

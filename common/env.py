@@ -33,6 +33,8 @@ class DMCEnv:
         if not np.isfinite(steps):
             raise ValueError(f"env {name!r} has no time limit; PEBBLE needs fixed-length episodes")
         self.episode_length = int(round(steps))
+        self.state_dim = int(self._env.physics.get_state().size)
+        self.previous_state = None  # MuJoCo's state (qpos, qvel, act) before the last step: what a frame of it needs
 
     @staticmethod
     def _flat(observation) -> np.ndarray:
@@ -44,8 +46,27 @@ class DMCEnv:
     def step(self, action: np.ndarray):
         """Returns (obs, true reward, done). `done` is the time limit: DMC has no other terminations here."""
         a = (np.clip(action, -1.0, 1.0).astype(np.float64) + 1.0) * self._scale + self._low
+        self.previous_state = self._env.physics.get_state()
         ts = self._env.step(a.astype(np.float32))
         return self._flat(ts.observation), float(ts.reward or 0.0), ts.last()
+
+    def render(self, height: int = 240, width: int = 320) -> np.ndarray:
+        """The current frame, (height, width, 3) uint8, from the task's first camera (needs MUJOCO_GL=egl)."""
+        return self._env.physics.render(height, width, camera_id=0)
+
+    def render_states(self, states: np.ndarray, height: int = 240, width: int = 320) -> np.ndarray:
+        """Frames (n, height, width, 3) of the physics states (n, state_dim) saved by `previous_state`. Use an env
+        of its own for this: the states replace this env's."""
+        physics, frames = self._env.physics, []
+        for state in states:
+            with physics.reset_context():
+                physics.set_state(state)
+            frames.append(physics.render(height, width, camera_id=0))
+        return np.stack(frames)
+
+    def close(self) -> None:
+        """Frees MuJoCo's rendering context (call it from the thread that rendered)."""
+        self._env.physics.free()
 
     def state_dict(self) -> dict:
         """Everything the env's future depends on: MuJoCo's full integration state, the step counter and the

@@ -63,6 +63,7 @@ class RunLogger:
         from torch.utils.tensorboard import SummaryWriter
 
         self.start = time.time() - elapsed
+        self.run_dir = run_dir
 
         rows, step = resume if resume else ({}, None)
         self.tables = {
@@ -89,10 +90,48 @@ class RunLogger:
         self.tables[table].write(row)
         self._scalars(table, row, step)
 
+    def video(self, tag: str, frames, step: int, fps: int = 30) -> None:
+        """An animated GIF of frames (T, H, W, 3) uint8 in TensorBoard's images (what add_video writes, without
+        moviepy)."""
+        import io
+
+        from PIL import Image
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        images = [Image.fromarray(f) for f in frames]
+        gif = io.BytesIO()
+        images[0].save(gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 // fps, loop=0)
+        t, h, w, c = frames.shape
+        image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=gif.getvalue())
+        self.tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+
     def close(self) -> None:
         for t in self.tables.values():
             t.close()
         self.tb.close()
+
+
+def write_mp4(path: Path, frames, fps: int) -> None:
+    """frames (T, H, W, 3) uint8 as an H.264 mp4 that browsers play (yuv420p, moov atom first), written whole or
+    not at all (a temporary file renamed)."""
+    import imageio_ffmpeg
+
+    h, w = frames.shape[1:3]
+    tmp = Path(path).with_suffix(".tmp.mp4")
+    writer = imageio_ffmpeg.write_frames(
+        str(tmp),
+        (w, h),
+        fps=fps,
+        codec="libx264",
+        pix_fmt_out="yuv420p",
+        output_params=["-movflags", "+faststart"],
+        macro_block_size=8,
+    )
+    writer.send(None)
+    for frame in frames:
+        writer.send(frame.tobytes())
+    writer.close()
+    tmp.replace(path)
 
 
 def clock(seconds) -> str:

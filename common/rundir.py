@@ -39,6 +39,10 @@ IGNORED_FLAGS = (
     "num_threads",
     "output_dir",
     "progress_every",
+    "show_queries",
+    "label_host",
+    "label_port",
+    "capture_video",
 )
 MAX_SEED = 2**32 - 1 - 1_000_000  # dm_control seeds are 32-bit; the evaluation env uses seed + 1,000,000
 TAG = re.compile(r"[A-Za-z0-9._-]*")
@@ -63,6 +67,7 @@ def config_differences(path: Path, args: dict) -> list:
         saved = json.loads((path / "config.json").read_text())
     except (OSError, ValueError):
         return ["config.json missing or unreadable"]
+    args = json.loads(json.dumps(args))  # as config.json holds them (tuples become lists)
     return sorted(k for k, v in args.items() if k not in IGNORED_FLAGS and saved.get(k, object()) != v)
 
 
@@ -90,10 +95,17 @@ def plan_run_dir(path: Path, overwrite: bool, resume: str, args: dict) -> str:
     return "resume" if checkpoint.exists(path) else "restart"
 
 
-def create_run_dir(path: Path, clear: bool) -> None:
-    """Creates the run directory, first emptying it when `clear` (--overwrite, or a restart)."""
+KEPT_ON_RESTART = ("labels.jsonl",)  # a person's answers: a restarted run asks only the queries not answered yet
+
+
+def create_run_dir(path: Path, clear: bool, keep: tuple = ()) -> None:
+    """Creates the run directory, first emptying it when `clear` (--overwrite, or a restart), but for the files
+    named in `keep`."""
     if clear and path.is_dir():
-        shutil.rmtree(path)
+        for entry in path.iterdir():
+            if entry.name in keep:
+                continue
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
     path.mkdir(parents=True, exist_ok=True)
 
 

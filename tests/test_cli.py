@@ -160,6 +160,12 @@ BAD = [
     (["--reward-lr", "0"], "--reward-lr must be positive"),
     (["--teacher-beta", "nan"], "--teacher-beta must be a finite number, got nan"),
     (["--teacher-gamma", "inf"], "--teacher-gamma must be a finite number, got inf"),
+    (["--teacher", "replay"], "--teacher replay needs --labels PATH"),
+    (["--labels", "labels.jsonl"], "--teacher replay needs --labels PATH"),
+    (["--teacher", "replay", "--labels", "/no/labels.jsonl"], "label store /no/labels.jsonl does not exist"),
+    (["--preload-labels", "/no/a.jsonl"], "label store /no/a.jsonl does not exist"),
+    (["--teacher", "human", "--show-queries"], "--show-queries shows the oracle's labelling"),
+    (["--label-port", "70000"], "--label-port must be in [0, 65535], got 70000"),
 ]
 SAC_TOO = [  # flags sac_true_reward.py has as well
     (["--critic-lr", "-inf"], "--critic-lr must be a finite number, got -inf"),

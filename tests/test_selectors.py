@@ -34,7 +34,13 @@ class FakeEnsemble:
 def tagged_queries(module, tags1, tags2, segment=3, dim=2):
     sa1, sa2 = np.zeros((len(tags1), segment, dim), np.float32), np.zeros((len(tags2), segment, dim), np.float32)
     sa1[:, 0, 0], sa2[:, 0, 0] = tags1, tags2
-    return module.Queries(sa1, sa2, np.zeros((len(tags1), segment)), np.zeros((len(tags2), segment)))
+    r1, r2, at1, at2 = (
+        np.zeros((len(tags1), segment)),
+        np.zeros((len(tags2), segment)),
+        np.zeros((len(tags1), 2)),
+        np.zeros((len(tags2), 2)),
+    )
+    return module.Queries(sa1, sa2, r1, r2, at1, at2)
 
 
 def test_disagreement_and_entropy_scores_by_hand():

@@ -228,10 +228,10 @@ class Recorder:
                 self.in_pretrain = False
 
         @wrap(mod)
-        def evaluate(orig, env, agent, episodes):
+        def evaluate(orig, env, agent, episodes, *rest):
             self.in_eval, self.eval_steps = True, 0
             try:
-                out = orig(env, agent, episodes)
+                out = orig(env, agent, episodes, *rest)
             finally:
                 self.in_eval = False
             if self.eval_steps != episodes * EPISODE:
