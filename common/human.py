@@ -27,6 +27,11 @@ FPS = 30  # a 50-step segment is 1.7 s of video, as in Christiano et al. (2017)
 CLIP_SIZE = (200, 200)  # height, width
 PAGE = Path(__file__).with_name("human_page.html")
 QUESTION = "Which clip shows the agent doing the task better?"
+GOALS = {  # what "better" means, for the tasks the presets name; other tasks show their name only
+    "walker_walk": "walk forward, upright, at a steady pace",
+    "quadruped_walk": "walk forward",
+    "cheetah_run": "run forward, fast",
+}
 
 
 def digest(sa1: np.ndarray, sa2: np.ndarray) -> str:
@@ -195,6 +200,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
                 200,
                 dict(
                     task=self.server.task,
+                    goal=GOALS.get(self.server.task, ""),
                     question=QUESTION,
                     open=True,
                     session=session.number,
