@@ -1,7 +1,8 @@
-"""Throughput of each PEBBLE phase at the paper configuration, side by side in one run.
+"""Throughput of each PEBBLE phase at the paper configuration, side by side in one run, on the CPU or a GPU.
 
     python benchmarks/throughput.py                      # walker_walk and quadruped_walk, fp32 and bf16
     python benchmarks/throughput.py --envs walker_walk --reps 5 --out bench-out/throughput.md
+    python benchmarks/throughput.py --envs walker_walk --skip-phases --share 1 2 4   # compile and sharing only
 
 Phases: env step, acting, r_hat per step, SAC phase step (minibatch + update + act + env step + r_hat +
 buffer writes), pre-training step (the same with the k-NN intrinsic reward over 10k stored states), and a
@@ -9,17 +10,25 @@ feedback session (uniform sampling of reward_batch pairs, reward training epoch 
 of a full 1M buffer). The reference is a bare fp32 SAC update of the same networks written independently
 below (plain MLPs, default Adam), timed interleaved with ours so machine noise hits both alike.
 A separate process measures the peak memory of a quadruped_walk run with a 1M-transition buffer.
-"""
+Then the SAC phase and pre-training step eager, with --compile and (on CUDA) with --compile --cudagraphs,
+interleaved; and, with --share (default 1 2 4 on CUDA), the aggregate env steps/s of that many runs started
+together on the device, as a seed sweep with --jobs-per-gpu runs them. On a GPU every timed call ends with a
+device synchronisation."""
 
 import argparse
+import csv
 import json
 import math
+import os
 import resource
+import shlex
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -38,7 +47,7 @@ CPU = torch.device("cpu")
 class BareSAC:
     """The textbook SAC update of the same sizes, no tricks: the yardstick for our update."""
 
-    def __init__(self, obs_dim, act_dim, hidden, depth, lr=5e-4):
+    def __init__(self, obs_dim, act_dim, hidden, depth, device, lr=5e-4):
         def net(i, o):
             layers = []
             for _ in range(depth):
@@ -48,9 +57,11 @@ class BareSAC:
 
         self.actor, self.q1, self.q2 = net(obs_dim, 2 * act_dim), net(obs_dim + act_dim, 1), net(obs_dim + act_dim, 1)
         self.q1t, self.q2t = net(obs_dim + act_dim, 1), net(obs_dim + act_dim, 1)
+        for m in (self.actor, self.q1, self.q2, self.q1t, self.q2t):
+            m.to(device)
         self.q1t.load_state_dict(self.q1.state_dict())
         self.q2t.load_state_dict(self.q2.state_dict())
-        self.log_alpha = torch.tensor(math.log(0.1), requires_grad=True)
+        self.log_alpha = torch.tensor(math.log(0.1), device=device, requires_grad=True)
         self.opt_a = torch.optim.Adam(self.actor.parameters(), lr=lr)
         self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=lr)
         self.opt_t = torch.optim.Adam([self.log_alpha], lr=1e-4)
@@ -90,21 +101,29 @@ class BareSAC:
                 for net, tgt in ((self.q1, self.q1t), (self.q2, self.q2t)):
                     for p, pt in zip(net.parameters(), tgt.parameters()):
                         pt.mul_(0.995).add_(0.005 * p)
-        return lq.item()
+        return lq.detach()
 
 
-def timed(fn, reps, warmup=2):
+def sync(device: torch.device) -> None:
+    """Waits for the device's queued work: a GPU step is only timed once it has run."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, reps, device=CPU, warmup=2):
     for _ in range(warmup):
         fn()
     out = []
     for _ in range(reps):
+        sync(device)
         t = time.perf_counter()
         fn()
+        sync(device)
         out.append(time.perf_counter() - t)
     return out
 
 
-def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict:
+def interleaved(fns: dict, reps: int, device=CPU, warmup: int = 2) -> dict:
     """Median seconds per call of each function, timed round-robin."""
     for fn in fns.values():
         for _ in range(warmup):
@@ -112,8 +131,10 @@ def interleaved(fns: dict, reps: int, warmup: int = 2) -> dict:
     times = {k: [] for k in fns}
     for _ in range(reps):
         for k, fn in fns.items():
+            sync(device)
             t = time.perf_counter()
             fn()
+            sync(device)
             times[k].append(time.perf_counter() - t)
     return {k: statistics.median(v) for k, v in times.items()}
 
@@ -129,7 +150,44 @@ def fill_buffer(buf, n, rng):
     buf.size, buf.idx = n, n % buf.capacity
 
 
-def bench_env(env_name: str, reps: int) -> list:
+def workload(env_name: str, args, device: torch.device, rng) -> SimpleNamespace:
+    """A run's objects at args' configuration (a 200k replay buffer, 10k states for the k-NN) and one env step of
+    each phase as the loop takes it: act, update, env step, r_hat and the writes into the buffer and pool."""
+    env = DMCEnv(env_name, 0)
+    od, ad = env.obs_dim, env.act_dim
+    torch.manual_seed(0)
+    w = SimpleNamespace(env=env, args=args, step=0, obs=env.reset())
+    w.agent, w.model = pu.SAC(od, ad, args, device), pu.RewardEnsemble(od + ad, args, device)
+    w.buf, w.pre_buf = pu.ReplayBuffer(200_000, od, ad, device), pu.ReplayBuffer(10_000, od, ad, device)
+    fill_buffer(w.buf, 200_000, rng)
+    fill_buffer(w.pre_buf, 10_000, rng)
+    w.stats = pu.RunningStd(device, True)
+    w.pool = pu.QueryPool(100, env.episode_length, od, ad)
+
+    def extras(a):  # the loop's per-step work after the update, as main() does it (r_hat stays on the device)
+        next_obs, r, done = env.step(a)
+        r_hat = w.model.predict(pu.to_device(np.concatenate([w.obs, a]), device).unsqueeze(0))[0]
+        w.pool.add(w.obs, a, r, done)
+        w.buf.add(w.obs, a, r_hat, next_obs, 1.0)
+        w.obs = env.reset() if done else next_obs
+
+    def sac():
+        a = w.agent.act(w.obs, deterministic=False)
+        w.agent.update(*w.buf.sample(args.batch_size, rng), update_target=w.step % 2 == 0)
+        extras(a)
+        w.step += 1
+
+    def pretrain():
+        a = w.agent.act(w.obs, deterministic=False)
+        pu.pretrain_update(w.agent, w.pre_buf, w.stats, args, rng, update_target=w.step % 2 == 0)
+        extras(a)
+        w.step += 1
+
+    w.extras, w.sac, w.pretrain = extras, sac, pretrain
+    return w
+
+
+def bench_env(env_name: str, reps: int, device: torch.device) -> tuple:
     rows = []
     rng = np.random.default_rng(0)
     env = DMCEnv(env_name, 0)
@@ -145,76 +203,45 @@ def bench_env(env_name: str, reps: int) -> list:
 
     results = {}
     for precision in ("fp32", "bf16"):
-        args = pu.resolve(pu.Args(env=env_name, precision=precision))
-        torch.manual_seed(0)
-        agent = pu.SAC(obs_dim, act_dim, args, CPU)
-        model = pu.RewardEnsemble(obs_dim + act_dim, args, CPU)
-        buf = pu.ReplayBuffer(200_000, obs_dim, act_dim, CPU)
-        fill_buffer(buf, 200_000, rng)
-        pre_buf = pu.ReplayBuffer(10_000, obs_dim, act_dim, CPU)
-        fill_buffer(pre_buf, 10_000, rng)
-        stats = pu.RunningStd(CPU, True)
-        obs = env.reset()
-        pool = pu.QueryPool(100, env.episode_length, obs_dim, act_dim)
-        state = {"obs": obs, "step": 0}
-
-        def per_step_extras(a):
-            next_obs, r, done = env.step(a)
-            sa = torch.as_tensor(np.concatenate([state["obs"], a]))
-            r_hat = model.predict(sa.unsqueeze(0)).item()
-            pool.add(state["obs"], a, r, done)
-            buf.add(state["obs"], a, r_hat, next_obs, 1.0)
-            state["obs"] = env.reset() if done else next_obs
-
-        def sac_phase_step():
-            a = agent.act(state["obs"], deterministic=False)
-            agent.update(*buf.sample(args.batch_size, rng), update_target=state["step"] % 2 == 0)
-            per_step_extras(a)
-            state["step"] += 1
-
-        def pretrain_step():
-            a = agent.act(state["obs"], deterministic=False)
-            pu.pretrain_update(agent, pre_buf, stats, args, rng, update_target=state["step"] % 2 == 0)
-            per_step_extras(a)
-            state["step"] += 1
-
+        w = workload(env_name, pu.resolve(pu.Args(env=env_name, precision=precision)), device, rng)
+        args, model = w.args, w.model
         fns = {
-            "sac": sac_phase_step,
-            "pretrain": pretrain_step,
-            "act": lambda: agent.act(state["obs"], deterministic=False),
-            "r_hat": lambda: model.predict(torch.zeros(1, obs_dim + act_dim)).item(),
+            "sac": w.sac,
+            "pretrain": w.pretrain,
+            "act": lambda: w.agent.act(w.obs, deterministic=False),
+            "r_hat": lambda: model.predict(torch.zeros(1, obs_dim + act_dim, device=device)),
         }
         if precision == "fp32":
-            bare = BareSAC(obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
-            fns["bare"] = lambda: bare.update(*buf.sample(args.batch_size, rng))
-            fns["update"] = lambda: float(
-                agent.update(*buf.sample(args.batch_size, rng), update_target=True)["critic_loss"]
-            )
-        results[precision] = interleaved(fns, reps)
+            bare = BareSAC(obs_dim, act_dim, args.hidden_dim, args.hidden_depth, device)
+            fns["bare"] = lambda: bare.update(*w.buf.sample(args.batch_size, rng))
+            fns["update"] = lambda: w.agent.update(*w.buf.sample(args.batch_size, rng), update_target=True)
+        results[precision] = interleaved(fns, reps, device)
         for _ in range(1000):  # fill the query pool with one real episode at least
-            per_step_extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
-        while pool.complete < 1:
-            per_step_extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
-        pool.complete = pool.slots - 1  # pretend the pool is full (100 episodes): sampling cost does not depend on it
+            w.extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
+        while w.pool.complete < 1:
+            w.extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
+        w.pool.complete = (
+            w.pool.slots - 1
+        )  # pretend the pool is full (100 episodes): sampling cost does not depend on it
 
         def session_sampling():
-            q = pu.sample_uniform(pool, args.reward_batch, args, rng)
+            q = pu.sample_uniform(w.pool, args.reward_batch, args, rng)
             Teacher().label(q.r1, q.r2, rng)
 
-        prefs = pu.PreferenceBuffer(1000, args.segment, obs_dim + act_dim, CPU)
+        prefs = pu.PreferenceBuffer(1000, args.segment, obs_dim + act_dim, device)
         prefs.add(
             rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32),
             rng.normal(size=(1000, args.segment, obs_dim + act_dim)).astype(np.float32),
             rng.integers(0, 2, 1000),
         )
-        big = pu.ReplayBuffer(1_000_000, obs_dim, act_dim, CPU)
+        big = pu.ReplayBuffer(1_000_000, obs_dim, act_dim, device)
         fill_buffer(big, 1_000_000, rng)
-        relabel = statistics.median(timed(lambda: big.relabel(model), 2, 1))
-        big = None  # free the 1M buffer before the next precision
+        relabel = statistics.median(timed(lambda: big.relabel(model), 2, device, 1))
+        big = w = None  # free the 1M buffer before the next precision
         results[precision].update(
-            sampling=statistics.median(timed(session_sampling, reps)),
+            sampling=statistics.median(timed(session_sampling, reps, device)),
             reward_epoch=statistics.median(
-                timed(lambda: pu.train_reward_epoch(model, prefs, rng), max(2, reps // 3), 1)
+                timed(lambda: pu.train_reward_epoch(model, prefs, rng), max(2, reps // 3), device, 1)
             ),
             relabel=relabel,
         )
@@ -241,24 +268,64 @@ def bench_env(env_name: str, reps: int) -> list:
     }
 
 
-def peak_memory(env_name: str, capacity: int) -> float:
-    """Peak RSS (GiB) of the objects of a run with a full buffer, a full query pool and 2000 labels."""
+def bench_modes(env_name: str, reps: int, device: torch.device) -> dict:
+    """Seconds per env step of the SAC phase and of pre-training, fp32, eager against --compile (and, on CUDA,
+    --compile --cudagraphs), interleaved in one run; the first calls, which compile, are warm-up."""
+    rng = np.random.default_rng(0)
+    modes = {"eager": {}, "compile": dict(compile=True)}
+    if device.type == "cuda":
+        modes["cudagraphs"] = dict(compile=True, cudagraphs=True)
+    ws = {m: workload(env_name, pu.resolve(pu.Args(env=env_name, **flags)), device, rng) for m, flags in modes.items()}
+    t = time.perf_counter()
+    for w in ws.values():
+        w.sac(), w.pretrain()
+    warm = time.perf_counter() - t
+    fns = {(m, phase): getattr(w, phase) for m, w in ws.items() for phase in ("sac", "pretrain")}
+    return dict(times=interleaved(fns, reps, device, warmup=3), first_calls_s=warm)
+
+
+def share(n_runs: int, flags: list, device: torch.device, out: Path) -> dict:
+    """Aggregate env steps/s of n_runs runs started together on one device (a seed sweep with --jobs-per-gpu):
+    each run's steps/s over its last episode, when all of them are in the SAC phase, summed."""
+    threads = max(1, (os.cpu_count() or 1) // n_runs) if device.type == "cpu" else 0
+    procs = []
+    for i in range(n_runs):
+        cmd = [sys.executable, str(ROOT / "pebble_uniform.py"), "--seed", str(i + 1), *flags]
+        cmd += ["--num-threads", str(threads), "--output-dir", str(out / f"share{n_runs}"), "--overwrite"]
+        cmd += [] if device.type == "cuda" else ["--no-cuda"]
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+    sps = []
+    for proc in procs:
+        _, err = proc.communicate()
+        if proc.returncode != 0:
+            raise SystemExit(f"a shared run failed: {err[-2000:]}")
+    for train in sorted((out / f"share{n_runs}").rglob("train.csv")):
+        with open(train) as f:
+            sps.append(float(list(csv.DictReader(f))[-1]["sps"]))
+    return dict(runs=n_runs, threads_each=threads, per_run=sps, aggregate=sum(sps))
+
+
+def peak_memory(env_name: str, capacity: int, device: torch.device) -> float:
+    """Peak memory (GiB) of the objects of a run with a full buffer, a full query pool and 2000 labels: the
+    process's RSS on the CPU, the allocator's peak on a GPU."""
     rng = np.random.default_rng(0)
     env = DMCEnv(env_name, 0)
     args = pu.resolve(pu.Args(env=env_name, max_feedback=2000))
     od, ad = env.obs_dim, env.act_dim
-    agent = pu.SAC(od, ad, args, CPU)
-    model = pu.RewardEnsemble(od + ad, args, CPU)
-    buf = pu.ReplayBuffer(capacity, od, ad, CPU)
+    agent = pu.SAC(od, ad, args, device)
+    model = pu.RewardEnsemble(od + ad, args, device)
+    buf = pu.ReplayBuffer(capacity, od, ad, device)
     fill_buffer(buf, capacity, rng)
     pool = pu.QueryPool(100, env.episode_length, od, ad)
     pool.inputs[:] = 1.0  # touch every page
-    prefs = pu.PreferenceBuffer(args.max_feedback, args.segment, od + ad, CPU)
+    prefs = pu.PreferenceBuffer(args.max_feedback, args.segment, od + ad, device)
     prefs.seg1.fill_(1.0)
     prefs.seg2.fill_(1.0)
     buf.relabel(model)
     for _ in range(3):
         agent.update(*buf.sample(args.batch_size, rng), update_target=True)
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**30
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
@@ -269,41 +336,81 @@ def duration(t) -> str:
     return f"{t * 1e3:.1f} ms ({1 / t:,.0f}/s)" if t < 1 else f"{t:.2f} s"
 
 
+SHARE_FLAGS = (  # the paper configuration (walker_walk), one session at step 2000, the last episode all SAC phase
+    "--env walker_walk --num-seed-steps 1000 --num-unsup-steps 1000 --num-train-steps 4000 --num-interact 100000 "
+    "--max-feedback 100 --eval-frequency 4000 --num-eval-episodes 1 --checkpoint-every 100000 --progress-every 0"
+)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", nargs="+", default=["walker_walk", "quadruped_walk"])
     p.add_argument("--reps", type=int, default=9, help="timed repetitions per phase (median reported)")
     p.add_argument("--out", type=Path, help="also write the Markdown table here (and a .json beside it)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="default: cuda if seen")
+    p.add_argument("--skip-phases", action="store_true", help="only the eager/compile table and the sharing runs")
+    p.add_argument("--no-modes", action="store_true", help="leave out the eager / compile / cudagraphs table")
+    p.add_argument(
+        "--share",
+        type=int,
+        nargs="*",
+        help="numbers of runs to start together on the device (default 1 2 4 on CUDA, none on the CPU)",
+    )
+    p.add_argument("--share-flags", default=SHARE_FLAGS, help="the shared runs' flags (default: %(default)s)")
     p.add_argument("--memory-only", metavar="ENV", help=argparse.SUPPRESS)
     opts = p.parse_args()
+    device = torch.device(opts.device)
     if opts.memory_only:
-        print(json.dumps({"peak_gib": peak_memory(opts.memory_only, 1_000_000)}))
+        print(json.dumps({"peak_gib": peak_memory(opts.memory_only, 1_000_000, device)}))
         return
-    lines = [
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden 1024x2, batch 1024",
-        "",
-        "| env | phase | fp32 | bf16 |",
-        "|---|---|---|---|",
-    ]
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    lines = [f"torch {torch.__version__}, {name}, hidden 1024x2, batch 1024"]
     summary = {}
-    for env_name in opts.envs:
-        rows, ratios = bench_env(env_name, opts.reps)
-        summary[env_name] = ratios
-        for env, phase, t32, t16 in rows:
-            lines.append(f"| {env} | {phase} | {duration(t32)} | {duration(t16)} |")
-        proc = subprocess.run([sys.executable, __file__, "--memory-only", env_name], capture_output=True, text=True)
-        summary[env_name]["peak_gib_1m"] = json.loads(proc.stdout.strip().splitlines()[-1])["peak_gib"]
-    lines += [
-        "",
-        "| env | SAC phase / bare update | pre-training / bare | our update / bare | SAC phase bf16 / bare fp32 "
-        "| relabel 1M (fp32) | peak memory, 1M buffer |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for env, s in summary.items():
-        lines.append(
-            f"| {env} | {s['sac_ratio']:.2f}x | {s['pretrain_ratio']:.2f}x | {s['update_ratio']:.2f}x | "
-            f"{s['sac_ratio_bf16']:.2f}x | {s['relabel_1m_s']:.2f} s | {s['peak_gib_1m']:.2f} GiB |"
-        )
+    if not opts.skip_phases:
+        lines += ["", "| env | phase | fp32 | bf16 |", "|---|---|---|---|"]
+        for env_name in opts.envs:
+            rows, ratios = bench_env(env_name, opts.reps, device)
+            summary[env_name] = ratios
+            for env, phase, t32, t16 in rows:
+                lines.append(f"| {env} | {phase} | {duration(t32)} | {duration(t16)} |")
+            cmd = [sys.executable, __file__, "--memory-only", env_name, "--device", opts.device]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            summary[env_name]["peak_gib_1m"] = json.loads(proc.stdout.strip().splitlines()[-1])["peak_gib"]
+        lines += [
+            "",
+            "| env | SAC phase / bare update | pre-training / bare | our update / bare | SAC phase bf16 / bare fp32 "
+            "| relabel 1M (fp32) | peak memory, 1M buffer |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for env, s in summary.items():
+            lines.append(
+                f"| {env} | {s['sac_ratio']:.2f}x | {s['pretrain_ratio']:.2f}x | {s['update_ratio']:.2f}x | "
+                f"{s['sac_ratio_bf16']:.2f}x | {s['relabel_1m_s']:.2f} s | {s['peak_gib_1m']:.2f} GiB |"
+            )
+    if not opts.no_modes:
+        lines += ["", "| env | phase (fp32, one env step) | eager | compile | cudagraphs | compile / eager |"]
+        lines.append("|---|---|---|---|---|---|")
+        for env_name in opts.envs:
+            m = bench_modes(env_name, opts.reps, device)
+            summary.setdefault(env_name, {})["modes"] = {f"{k[0]} {k[1]}": v for k, v in m["times"].items()}
+            summary[env_name]["first_calls_s"] = m["first_calls_s"]
+            for phase, label in (("sac", "SAC phase"), ("pretrain", "pre-training")):
+                t = {mode: m["times"].get((mode, phase)) for mode in ("eager", "compile", "cudagraphs")}
+                lines.append(
+                    f"| {env_name} | {label} | {duration(t['eager'])} | {duration(t['compile'])} | "
+                    f"{duration(t['cudagraphs'])} | {t['compile'] / t['eager']:.2f}x |"
+                )
+            lines.append(f"| {env_name} | first calls of every mode (compilation) | {m['first_calls_s']:.0f} s | | | |")
+    counts = opts.share if opts.share is not None else ([1, 2, 4] if device.type == "cuda" else [])
+    if counts:
+        lines += ["", f"Runs sharing the {device.type.upper()}: `{opts.share_flags}`", ""]
+        lines += ["| runs | threads each | steps/s of each (last episode) | aggregate steps/s |", "|---|---|---|---|"]
+        with tempfile.TemporaryDirectory() as tmp:
+            for n in counts:
+                r = share(n, shlex.split(opts.share_flags), device, Path(tmp))
+                summary.setdefault("share", []).append(r)
+                each = " / ".join(f"{x:.0f}" for x in r["per_run"])
+                lines.append(f"| {n} | {r['threads_each'] or 'default'} | {each} | {r['aggregate']:.0f} |")
     text = "\n".join(lines)
     print(text)
     if opts.out:

@@ -10,14 +10,14 @@ after the seed phase is a per-step read; the only one allowed is SAC.act's (the 
 import collections
 import sys
 
-import pytest
 import torch
 import tyro
 
-from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS
+from conftest import ROOT, SMALL_FLAGS
 
 READS = ("item", "tolist", "numpy", "cpu", "__float__", "__int__", "__bool__", "__index__", "__array__")
-FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))
+# the small flag set to one feedback session (step 1500) and 500 steps of SAC on r_hat after it
+FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]), **{"--num-train-steps": "2000", "--eval-frequency": "2000"})
 POLICY_STEPS = int(FLAGS["--num-train-steps"]) - int(FLAGS["--num-seed-steps"])
 
 
@@ -39,11 +39,12 @@ def reads_by_site(monkeypatch, module, argv) -> collections.Counter:
     return sites
 
 
-@pytest.mark.parametrize("script", ["pebble_uniform", "sac_true_reward"])
-def test_the_only_host_read_per_env_step_is_the_action(script, tmp_path, monkeypatch):
+def test_the_only_host_read_per_env_step_is_the_action(tmp_path, monkeypatch):
+    """pebble_uniform's loop (sac_true_reward's runs the same SAC, buffer and acting code, verbatim: the structure
+    test)."""
     sys.path.insert(0, str(ROOT))
-    module = __import__(script)
-    flags = SMALL_FLAGS if script.startswith("pebble") else SAC_FLAGS
+    module = __import__("pebble_uniform")
+    flags = [x for kv in FLAGS.items() for x in kv]
     sites = reads_by_site(monkeypatch, module, [*flags, "--output-dir", str(tmp_path)])
     assert sites, "no host read was recorded at all: the instrumentation is broken"
     per_step = {site for site, n in sites.items() if n >= POLICY_STEPS}

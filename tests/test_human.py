@@ -16,16 +16,22 @@ import urllib.request
 from collections import namedtuple
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
 import pytest
-import torch
+import tyro
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from common.human import Labeller, LabelStore, Session, digest, export_npz
-from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS, read_csv
+from conftest import ROOT, SMALL_FLAGS, read_csv, run_script
 from test_end_to_end import strip_timing
 
-# two sessions of 3 queries: little to render, every path taken
+sys.path.insert(0, str(ROOT))
+import pebble_uniform as pu  # noqa: E402
+
+# two sessions of 3 queries (steps 1500 and 2000): little to render, every path taken
 FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]), **{"--max-feedback": "6", "--reward-batch": "3"})
+FLAGS.update({"--num-train-steps": "2500", "--eval-frequency": "2500"})
 HUMAN_FLAGS = [x for kv in FLAGS.items() for x in kv] + ["--checkpoint-every", "1000"]
 RUN = ("walker_walk", "pebble_uniform", "feedback6", "seed7")
 Q = namedtuple("Q", "sa1 sa2 r1 r2 at1 at2")
@@ -204,26 +210,19 @@ def test_a_person_labels_a_run_over_http_killed_mid_session_and_the_store_replay
     sessions = read_csv(run / "sessions.csv")
     assert [int(r["labeled"]) for r in sessions] == [2, 3]
 
-    replay = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "pebble_uniform.py"),
-            "--seed",
-            "7",
-            *HUMAN_FLAGS,
-            "--teacher",
-            "replay",
-            "--labels",
-            str(run / "labels.jsonl"),
-            "--output-dir",
-            str(tmp_path / "replay"),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
+    store = str(run / "labels.jsonl")
+    run_script(
+        "pebble_uniform.py",
+        "--seed",
+        "7",
+        *HUMAN_FLAGS,
+        "--teacher",
+        "replay",
+        "--labels",
+        store,
+        "--output-dir",
+        str(tmp_path / "replay"),
     )
-    assert replay.returncode == 0, replay.stderr[-2000:]
     for table in ("train.csv", "eval.csv", "sessions.csv"):
         replayed = read_csv(tmp_path.joinpath("replay", *RUN, table))
         assert strip_timing(replayed) == strip_timing(read_csv(run / table)), table
@@ -313,31 +312,39 @@ def check_screenshot(path: Path, videos) -> None:
         assert box.size and box.std() > 10, f"the video at {r} looks blank"
 
 
-def oracle_run(out: Path, seed: int, *flags) -> Path:
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "pebble_uniform.py"),
-            "--seed",
-            str(seed),
-            *HUMAN_FLAGS,
-            *flags,
-            "--output-dir",
-            str(out),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return out.joinpath(*RUN[:3], f"seed{seed}")
+def oracle_runs(out: Path, seed: int, **arms) -> dict:
+    """Runs of pebble_uniform.py side by side, one thread each (the machine's two cores): {name: run directory}."""
+    procs = {
+        name: subprocess.Popen(
+            [
+                sys.executable,
+                str(ROOT / "pebble_uniform.py"),
+                "--seed",
+                str(seed),
+                *HUMAN_FLAGS,
+                *flags,
+                "--num-threads",
+                "1",
+                "--output-dir",
+                str(out / name),
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name, flags in arms.items()
+    }
+    for name, proc in procs.items():
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, f"{name}: {err[-2000:]}"
+    return {name: out.joinpath(name, *RUN[:3], f"seed{seed}") for name in arms}
 
 
-def test_show_queries_renders_and_stores_the_oracles_answers_without_changing_the_run(tmp_path):
-    run = oracle_run(tmp_path / "shown", 7, "--show-queries")
-    plain = oracle_run(tmp_path / "plain", 7)
-    for table in ("train.csv", "eval.csv", "sessions.csv"):  # the same run as without --show-queries
+def test_show_queries_and_capture_video_render_without_changing_the_run(tmp_path):
+    runs = oracle_runs(tmp_path, 7, shown=["--show-queries", "--capture-video"], plain=[])
+    run, plain = runs["shown"], runs["plain"]
+    for table in ("train.csv", "eval.csv", "sessions.csv"):  # the same run as without the two flags
         assert strip_timing(read_csv(run / table)) == strip_timing(read_csv(plain / table)), table
     records = LabelStore(run / "labels.jsonl").records
     assert len(records) == 6 and {r["labeller"] for r in records} == {"oracle"}
@@ -349,6 +356,12 @@ def test_show_queries_renders_and_stores_the_oracles_answers_without_changing_th
         ]
         assert all(c.stat().st_size > 1000 for c in clips)
 
+    reader = imageio_ffmpeg.read_frames(str(run / "videos" / "eval_step2500.mp4"))  # the one evaluation, at the end
+    assert next(reader)["size"] == (320, 240) and sum(1 for _ in reader) == 1000
+    acc = EventAccumulator(str(run / "tb"), size_guidance={"images": 0})
+    acc.Reload()
+    assert [e.step for e in acc.Images("eval/video")] == [2500]
+
     out = tmp_path / "labels.npz"
     assert export_npz(run / "labels.jsonl", out) == 6
     data = np.load(out)
@@ -356,42 +369,15 @@ def test_show_queries_renders_and_stores_the_oracles_answers_without_changing_th
     assert list(data["answer"]) == [r["answer"] for r in records]
     assert np.array_equal(data["seg2_reward"][5], records[5]["seg2"]["reward"])
 
-    pre = oracle_run(tmp_path / "pre", 8, "--keep-checkpoints", "--preload-labels", str(run / "labels.jsonl"))
-    state = torch.load(pre / "checkpoint.pt", weights_only=False)
-    labelled = sum(int(r["labeled"]) for r in read_csv(pre / "sessions.csv"))
-    assert state["prefs"]["size"] == 6 + labelled  # the store's pairs first, then this run's own
-    sa1 = np.concatenate([data["seg1_obs"], data["seg1_act"]], 2)
-    assert np.array_equal(state["prefs"]["seg1"][:6].numpy(), sa1)
-
-
-def test_capture_video_writes_the_evaluation_episodes(tmp_path):
-    import imageio_ffmpeg
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    flags = dict(zip(SAC_FLAGS[::2], SAC_FLAGS[1::2]))
-    flags.update({"--num-unsup-steps": "0", "--num-train-steps": "1000", "--eval-frequency": "1000"})
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "sac_true_reward.py"),
-            "--seed",
-            "7",
-            *[x for kv in flags.items() for x in kv],
-            "--capture-video",
-            "--output-dir",
-            str(tmp_path),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    run = tmp_path / "walker_walk" / "sac_true_reward" / "feedback0" / "seed7"
-    video = run / "videos" / "eval_step1000.mp4"
-    reader = imageio_ffmpeg.read_frames(str(video))
-    meta = next(reader)
-    assert meta["size"] == (320, 240) and sum(1 for _ in reader) == 1000
-    acc = EventAccumulator(str(run / "tb"), size_guidance={"images": 0})
-    acc.Reload()
-    assert [e.step for e in acc.Images("eval/video")] == [1000]
+    # --preload-labels: what main() puts into the preference buffer before the first session
+    args = pu.resolve(tyro.cli(pu.Args, args=[*HUMAN_FLAGS, "--preload-labels", str(run / "labels.jsonl")]))
+    sa1, sa2, labels = pu.load_preload(args, pu.DMCEnv("walker_walk", 0))
+    assert np.array_equal(sa1, np.concatenate([data["seg1_obs"], data["seg1_act"]], 2))
+    assert list(labels) == [r["label"] for r in records]
+    with pytest.raises(SystemExit):  # segments of another length
+        pu.load_preload(
+            pu.resolve(
+                tyro.cli(pu.Args, args=[*HUMAN_FLAGS, "--segment", "40", "--preload-labels", str(run / "labels.jsonl")])
+            ),
+            pu.DMCEnv("walker_walk", 0),
+        )

@@ -276,15 +276,22 @@ def test_kcenter_selects_whole_candidate_pairs_by_their_states_against_the_label
         np.testing.assert_array_equal(part, getattr(candidates, name)[expected], err_msg=name)
 
 
+# the small flag set without pre-training (the variants share it verbatim; test_pretrain and test_timeline cover
+# it): sessions at 1000, 1500 and 2000, the last two by the variant's selector
+VARIANT_FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))
+VARIANT_FLAGS.update({"--num-seed-steps": "1000", "--num-unsup-steps": "0", "--num-train-steps": "2500"})
+
+
 @pytest.mark.parametrize("name", SELECTORS[1:])
 def test_variant_runs_end_to_end_and_writes_what_the_baseline_writes(name, small_runs, tmp_path):
-    run_script(f"{name}.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(tmp_path))
+    flags = [x for kv in VARIANT_FLAGS.items() for x in kv]
+    run_script(f"{name}.py", "--env", "walker_walk", "--seed", "7", *flags, "--output-dir", str(tmp_path))
     run = tmp_path / "walker_walk" / name / "feedback30" / "seed7"
     baseline = small_runs[0]
     assert {p.name for p in run.iterdir()} == {p.name for p in baseline.iterdir()}
     for table in ("train.csv", "eval.csv", "sessions.csv"):
         assert list(read_csv(run / table)[0]) == list(read_csv(baseline / table)[0])
     sessions = read_csv(run / "sessions.csv")
-    assert [int(r["step"]) for r in sessions] == [1500, 2000, 2500] and [int(r["queries"]) for r in sessions] == [
+    assert [int(r["step"]) for r in sessions] == [1000, 1500, 2000] and [int(r["queries"]) for r in sessions] == [
         10
     ] * 3
