@@ -237,7 +237,7 @@ def bench_env(env_name: str, reps: int, device: torch.device) -> tuple:
         big = pu.ReplayBuffer(1_000_000, obs_dim, act_dim, device)
         fill_buffer(big, 1_000_000, rng)
         relabel = statistics.median(timed(lambda: big.relabel(model), 2, device, 1))
-        big = w = None  # free the 1M buffer before the next precision
+        big = None  # free the 1M buffer before the next precision
         results[precision].update(
             sampling=statistics.median(timed(session_sampling, reps, device)),
             reward_epoch=statistics.median(
