@@ -49,13 +49,15 @@ MUTANTS = {
     "relabel_never": ("no relabelling at all", "                buffer.relabel(reward_model)\n", ""),
     "relabel_before_training": (
         "the buffer relabelled before the reward model learns the new labels",
-        "                session = feedback_session(progress, pool, reward_model, prefs, teacher, args, "
-        'rngs["queries"])\n'
+        "                session = feedback_session(\n"
+        '                    progress, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]\n'
+        "                )\n"
         "                # relabel the replay buffer with the new reward\n                t = time.time()\n"
         "                buffer.relabel(reward_model)\n",
         "                t = time.time()\n                buffer.relabel(reward_model)\n"
-        "                session = feedback_session(progress, pool, reward_model, prefs, teacher, args, "
-        'rngs["queries"])\n',
+        "                session = feedback_session(\n"
+        '                    progress, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]\n'
+        "                )\n",
     ),
     "relabel_partial": (
         "relabelling skips the newest transition",
