@@ -48,13 +48,8 @@ class LabelStore:
     def __init__(self, path: Path):
         self.path = Path(path)
         self.lock = threading.Lock()
-        self.records = []
-        if self.path.exists():
-            for line in self.path.read_text().splitlines():
-                try:
-                    self.records.append(json.loads(line))
-                except ValueError:
-                    pass  # the unfinished last line of a killed run
+        lines = self.path.read_text().splitlines() if self.path.exists() else []
+        self.records = [record for record in map(parse_line, lines) if record is not None]
         self.index = {(r["session"], r["index"]): r for r in self.records}
 
     def get(self, session: int, index: int, key: str):
@@ -96,6 +91,14 @@ class LabelStore:
             for seg in ("seg1", "seg2")
         ]
         return sa[0], sa[1], np.array([r["label"] for r in kept], np.int64)
+
+
+def parse_line(line: str):
+    """A store line as a record, or None for the unfinished last line of a killed run."""
+    try:
+        return json.loads(line)
+    except ValueError:
+        return None
 
 
 def segment_record(sa: np.ndarray, rewards: np.ndarray, obs_dim: int) -> dict:
@@ -146,8 +149,7 @@ class LabelServer(http.server.ThreadingHTTPServer):
         super().__init__((host, port), Handler)
         self.token = secrets.token_urlsafe(16)
         self.task, self.on_answer = task, on_answer
-        self.session = None  # the open Session, or None between sessions
-        self.next_step = None
+        self.session = None  # the open Session, or None before the first
         self.lock = threading.Lock()
         threading.Thread(target=self.serve_forever, daemon=True).start()
 
@@ -191,7 +193,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
             return self.reply(200, PAGE.read_bytes(), "text/html; charset=utf-8")
         if url.path == "/api/state":
             if session is None:
-                return self.reply(200, dict(task=self.server.task, open=False, next_step=self.server.next_step))
+                return self.reply(200, dict(task=self.server.task, open=False))
             queries = [
                 dict(id=session.query_id(i), number=i + 1, answered=i in session.answers, ready=i < session.ready)
                 for i in range(len(session.keys))
@@ -283,7 +285,6 @@ class Labeller:
         store: Path = None,
     ):
         self.kind, self.show, self.stop = kind, show, stop
-        self.renders = kind == "human" or show
         self.run_dir, self.env_name, self.seed = run_dir, env_name, seed
         self.store = LabelStore(store or run_dir / "labels.jsonl") if kind != "oracle" or show else None
         self.server = self.render_env = None
@@ -319,7 +320,7 @@ class Labeller:
         clip_dir = self.run_dir / "queries" / f"session{session_number}"
         clip_dir.mkdir(parents=True, exist_ok=True)
         session = Session(session_number, step, keys, answered, clip_dir)
-        self.pending = dict(queries=queries, pool=pool, obs_dim=pool.obs_dim, step=step, shown=time.time())
+        self.pending = dict(queries=queries, obs_dim=pool.obs_dim)
         if self.kind == "oracle":  # --show-queries: the oracle answers, and the clips and page are made as for a person
             kept, labels = teacher.label(queries.r1, queries.r2, rng)
             oracle = {i: "skip" for i in range(len(keys))}

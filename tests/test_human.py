@@ -37,32 +37,11 @@ RUN = ("walker_walk", "pebble_uniform", "feedback6", "seed7")
 Q = namedtuple("Q", "sa1 sa2 r1 r2 at1 at2")
 
 
-class HumanRun:
-    """pebble_uniform.py --teacher human in a subprocess, and an HTTP client of its page."""
+class Page:
+    """An HTTP client of a labelling page."""
 
-    def __init__(self, out: Path, *flags):
-        cmd = [sys.executable, str(ROOT / "pebble_uniform.py"), "--seed", "7", *HUMAN_FLAGS, *flags]
-        self.proc = subprocess.Popen(
-            [*cmd, "--teacher", "human", "--output-dir", str(out)],
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.lines = queue.Queue()
-        threading.Thread(target=lambda: [self.lines.put(line) for line in self.proc.stderr], daemon=True).start()
-        self.stderr, self.url = [], None
-        end = time.time() + 300
-        while self.url is None:
-            try:
-                line = self.lines.get(timeout=1)
-            except queue.Empty:
-                assert self.proc.poll() is None and time.time() < end, "no URL printed: " + "".join(self.stderr)[-3000:]
-                continue
-            self.stderr.append(line)
-            match = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=(\S+)", line)
-            if match:
-                self.url, self.token = match.groups()
+    def __init__(self, url: str, token: str):
+        self.url, self.token = url, token
 
     def get(self, path: str):
         with urllib.request.urlopen(f"{self.url}{path}?token={self.token}", timeout=30) as reply:
@@ -76,6 +55,35 @@ class HumanRun:
                 return reply.status
         except urllib.error.HTTPError as err:
             return err.code
+
+
+class HumanRun(Page):
+    """pebble_uniform.py --teacher human in a subprocess, and a client of its page."""
+
+    def __init__(self, out: Path, *flags):
+        cmd = [sys.executable, str(ROOT / "pebble_uniform.py"), "--seed", "7", *HUMAN_FLAGS, *flags]
+        self.proc = subprocess.Popen(
+            [*cmd, "--teacher", "human", "--output-dir", str(out)],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.lines = queue.Queue()
+        threading.Thread(target=lambda: [self.lines.put(line) for line in self.proc.stderr], daemon=True).start()
+        self.stderr, url = [], None
+        end = time.time() + 300
+        while url is None:
+            try:
+                line = self.lines.get(timeout=1)
+            except queue.Empty:
+                assert self.proc.poll() is None and time.time() < end, "no URL printed: " + "".join(self.stderr)[-3000:]
+                continue
+            self.stderr.append(line)
+            match = re.search(r"(http://127\.0\.0\.1:\d+)/\?token=(\S+)", line)
+            if match:
+                url = match.groups()
+        super().__init__(*url)
 
     def next_open(self, session: int, deadline: float = 300):
         """The next unanswered query of `session` once its clips are ready (waits for the session to open)."""
@@ -138,8 +146,7 @@ def page(tmp_path):
     session.ready = 2
     lab.pending = dict(queries=q, obs_dim=3)
     lab.server.session = session
-    client = HumanRun.__new__(HumanRun)
-    client.url, client.token = lab.server.url.split("/?token=")
+    client = Page(*lab.server.url.split("/?token="))
     yield client, lab, session
     lab.close()
 
