@@ -7,8 +7,11 @@ dm_control are imported (a user's own values win):
                          that renders (--teacher human, --show-queries, --capture-video)
   CUBLAS_WORKSPACE_CONFIG  deterministic cuBLAS kernels on a GPU
   MKL_CBWR=AVX512        bitwise-reproducible multi-threaded fp32 MKL kernels on AVX-512 CPUs (same speed)
+and, on glibc, tells malloc to keep freed memory for reuse: a reward-model batch allocates tensors of megabytes,
+which glibc otherwise hands back to the system and page-faults in again at the next batch (docs/speed.md).
 """
 
+import ctypes
 import os
 import sys
 
@@ -29,3 +32,16 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 if _cpu_has("avx512f"):
     os.environ.setdefault("MKL_CBWR", "AVX512")
 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # needed by deterministic cuBLAS kernels
+
+
+def _keep_freed_memory() -> None:
+    """glibc's mallopt: M_TRIM_THRESHOLD (-1) 1 GiB, M_TOP_PAD (-2) 64 MiB, M_MMAP_THRESHOLD (-3) its 32 MiB maximum."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return  # not glibc (macOS, musl): nothing to tune
+    for option, value in ((-1, 1 << 30), (-2, 64 << 20), (-3, 32 << 20)):
+        libc.mallopt(option, value)
+
+
+_keep_freed_memory()
