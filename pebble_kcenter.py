@@ -378,12 +378,35 @@ def orthogonal_init(m: nn.Module) -> None:
         nn.init.zeros_(m.bias)
 
 
+class ScalarHead(torch.autograd.Function):
+    """A Linear with one output, in fp32 on a bf16 input h. Autograd's backward makes h's gradient an fp32 outer
+    product (a matmul with K = 1) and then casts it to bf16; this writes the same products into bf16 at once (one
+    pass over a reward batch's activations instead of two: docs/speed.md). Everything else is autograd's."""
+
+    @staticmethod
+    def forward(ctx, h, weight, bias):
+        h32 = h.float()
+        ctx.save_for_backward(h32, weight)
+        ctx.dtype = h.dtype
+        return F.linear(h32, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad):
+        h32, weight = ctx.saved_tensors
+        grad_h = torch.mul(grad, weight[0], out=torch.empty(h32.shape, dtype=ctx.dtype, device=h32.device))
+        grad_weight = grad.reshape(1, -1) @ h32.reshape(-1, h32.shape[-1])
+        return grad_h, grad_weight, grad.reshape(-1).sum(0, keepdim=True)
+
+
 def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
     """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
     a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
     h = net[:-head](x)
     with torch.autocast(h.device.type, enabled=False):
-        return net[-head:](h.float())
+        linear = net[-head]
+        if h.dtype == torch.float32 or linear.out_features != 1:
+            return net[-head:](h.float())
+        return net[len(net) - head + 1 :](ScalarHead.apply(h, linear.weight, linear.bias))
 
 
 class Actor(nn.Module):
@@ -695,6 +718,18 @@ ENSEMBLES = {
 }
 
 
+class AffineStack(nn.Sequential):
+    """Linear layers with nothing between them (the listing's deep net as written) make one affine map x A + c,
+    applied as one: A and c are the layers run in fp32 on the in_dim + 1 rows [0; I], then each row costs one
+    matmul instead of nine. The same function and gradients up to rounding (tests/test_reward_model.py)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d = self[0].in_features
+        with torch.autocast(x.device.type, enabled=False):
+            h = super().forward(torch.cat([torch.zeros(1, d, device=x.device), torch.eye(d, device=x.device)]))
+        return F.linear(x, (h[1:] - h[0]).T, h[0])
+
+
 def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
     layers, d = [], in_dim
     for _ in range(REWARD_DEPTH * (3 if arch.startswith("deep") else 1)):
@@ -707,6 +742,8 @@ def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
             if arch == "dropout":
                 layers.append(nn.Dropout(0.2))
         d = REWARD_HIDDEN
+    if arch == "deep_linear":
+        layers = [AffineStack(*layers)]
     out = {"tanh": nn.Tanh, "sig": nn.Sigmoid, "relu": nn.ReLU}[activation]()
     return nn.Sequential(*layers, nn.Linear(d, 1), out)
 
@@ -938,11 +975,12 @@ def state_features(sa1: np.ndarray, sa2: np.ndarray, obs_dim: int) -> np.ndarray
     return np.concatenate([sa1[..., :obs_dim].reshape(len(sa1), width), sa2[..., :obs_dim].reshape(len(sa2), width)], 1)
 
 
-def smallest_distances(x: np.ndarray, ref: np.ndarray, chunk: int = 1024) -> np.ndarray:
-    """For each row of x its smallest L2 distance to a row of ref (inf when ref is empty), in float64."""
+def smallest_distances(x: np.ndarray, ref: np.ndarray, chunk: int = 1024, x2=None) -> np.ndarray:
+    """For each row of x its smallest L2 distance to a row of ref (inf when ref is empty), in float64; x2, the
+    squared norms of x's rows, when the caller has them."""
     best = np.full(len(x), np.inf)
-    x = x.astype(np.float64)
-    x2 = (x * x).sum(1)
+    x = x.astype(np.float64, copy=False)
+    x2 = (x * x).sum(1) if x2 is None else x2
     for s in range(0, len(ref), chunk):
         r = ref[s : s + chunk].astype(np.float64)
         d2 = x2[:, None] + (r * r).sum(1)[None] - 2.0 * x @ r.T
@@ -952,12 +990,14 @@ def smallest_distances(x: np.ndarray, ref: np.ndarray, chunk: int = 1024) -> np.
 
 def kcenter_greedy(candidates: np.ndarray, labelled: np.ndarray, n: int) -> np.ndarray:
     """Indices of n candidates, each in turn the one farthest from the labelled rows and the picks so far."""
-    nearest = smallest_distances(candidates, labelled)
+    candidates = candidates.astype(np.float64)  # once, with the rows' squared norms, not once per pick
+    norms = (candidates * candidates).sum(1)
+    nearest = smallest_distances(candidates, labelled, x2=norms)
     picks = []
     for _ in range(n):
         nearest[picks] = -1.0  # never picked twice
         picks.append(int(np.argmax(nearest)))  # first index on ties
-        nearest = np.minimum(nearest, smallest_distances(candidates, candidates[picks[-1:]]))
+        nearest = np.minimum(nearest, smallest_distances(candidates, candidates[picks[-1:]], x2=norms))
     return np.array(picks, dtype=np.int64)
 
 
