@@ -69,7 +69,8 @@ def test_diverse_literal_is_figure_17_as_written():
     wn, drop, deep = model.members
     assert sum(isinstance(x, torch.nn.PReLU) for x in wn) == 3
     assert [type(x).__name__ for x in drop] == ["Linear", "Dropout"] * 3 + ["Linear", "Tanh"]
-    assert [type(x).__name__ for x in deep] == ["Linear"] * 10 + ["Tanh"]
+    assert [type(x).__name__ for x in deep] == ["AffineStack", "Linear", "Tanh"]
+    assert [type(x).__name__ for x in deep[0]] == ["Linear"] * 9
     with torch.no_grad():  # linear: the pre-activation output of a mix is the mix of the outputs
         a, b = torch.randn(5, 30), torch.randn(5, 30)
         deep.eval()
@@ -81,6 +82,50 @@ def test_diverse_literal_is_figure_17_as_written():
     assert not np.array_equal(model.segment_returns(sa), model.segment_returns(sa))
     corrected = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse")), CPU)
     assert np.array_equal(corrected.segment_returns(sa), corrected.segment_returns(sa))
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_affine_stack_is_its_layers_applied_one_by_one(precision):
+    """The literal deep net's nine linear layers, applied as one affine map, give the outputs and the gradients of
+    every layer's parameters that applying them one by one gives (fp32: to rounding; bf16: to its 8-bit mantissa)."""
+    torch.manual_seed(0)
+    stack = pu.AffineStack(*(torch.nn.Linear(d, 256) for d in [30] + [256] * 8))
+    x = torch.randn(4, 50, 30)
+    g = torch.randn(4, 50, 256)
+    results = []
+    for forward in (stack, lambda x: torch.nn.Sequential.forward(stack, x)):
+        stack.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            y = forward(x)
+        (y.float() * g).sum().backward()
+        results.append([y.detach().float()] + [p.grad.clone() for p in stack.parameters()])
+    rtol = 1e-4 if precision == "fp32" else 2e-2
+    for got, want in zip(*results):
+        scale = want.abs().max()
+        assert (got - want).abs().max() <= rtol * scale, (got - want).abs().max() / scale
+
+
+def test_scalar_head_gives_autograds_outputs_and_gradients_bit_for_bit():
+    """bf16 hidden layers, an fp32 one-output head: ScalarHead's backward writes h's gradient straight into bf16,
+    which must equal autograd's fp32 outer product cast to bf16, and so must every other output and gradient."""
+    torch.manual_seed(0)
+    net = pu.reward_member(30, "leaky_relu", "tanh")
+    x, g = torch.randn(6, 50, 30), torch.randn(6, 50, 1)
+
+    def autograd_head(net, x, head):  # fp32_head as it was before ScalarHead
+        h = net[:-head](x)
+        with torch.autocast("cpu", enabled=False):
+            return net[-head:](h.float())
+
+    results = []
+    for head in (pu.fp32_head, autograd_head):
+        net.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = head(net, x, head=2)
+        (y * g).sum().backward()
+        assert y.dtype == torch.float32
+        results.append([y.detach()] + [p.grad.clone() for p in net.parameters()])
+    assert all(torch.equal(got, want) for got, want in zip(*results))
 
 
 def test_segment_returns_sum_member_rewards_over_the_segment():
