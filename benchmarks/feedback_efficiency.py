@@ -422,7 +422,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a smoke test: walker only, a small pool, budget 100, 2 seeds, 25-step segments, 300 test "
+        help="a smoke test: walker only, a small pool, budgets 40 and 100, 2 seeds, 25-step segments, 300 test "
         "pairs, at most 10 reward epochs per session",
     )
     p.add_argument("--out", type=Path, default=Path("bench-out/feedback_efficiency"))
@@ -435,7 +435,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=None,
         help="queries per session (default 100, the dissertation's; --quick: 20; 0: budget / 10, BPref's)",
     )
-    p.add_argument("--budgets", nargs="+", type=int, default=None, help="default 500 1000 (quick: 100)")
+    p.add_argument("--budgets", nargs="+", type=int, default=None, help="default 500 1000 (quick: 40 100)")
     p.add_argument(
         "--every-budget",
         action="store_true",
@@ -470,7 +470,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.add_argument(f"--teacher-{name}", type=float, default=default)
     opts = p.parse_args(argv)
     opts.env = opts.env or (["walker_walk"] if opts.quick else ["walker_walk", "quadruped_walk"])
-    opts.budgets = opts.budgets or ([100] if opts.quick else [500, 1000])
+    opts.budgets = opts.budgets or ([40, 100] if opts.quick else [500, 1000])
     opts.seeds = opts.seeds or (2 if opts.quick else 5)
     opts.reward_update = opts.reward_update or (10 if opts.quick else 0)
     opts.segment = opts.segment or (25 if opts.quick else 50)
@@ -484,9 +484,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     return opts
 
 
+ENSEMBLE_COST = {"diverse-literal": 0, "diverse": 1}  # the arms of these ensembles run longest (their cells first)
+
+
 def grid(opts) -> list:
     """(env, arm, budget, seed) of every cell: every arm at the largest budget, at the smaller ones only the arms of
-    the claims (all of them with --every-budget); the longest first, so that the workers end together."""
+    the claims (all of them with --every-budget); the longest first (the largest budget, the dissertation's
+    ensembles, walker_walk, whose reward training runs more epochs), so that the workers end together."""
     cells = [
         (env, arm, budget, seed)
         for env in opts.env
@@ -495,7 +499,22 @@ def grid(opts) -> list:
         if opts.every_budget or budget == max(opts.budgets) or in_claims(arm)
         for seed in range(opts.seeds)
     ]
-    return sorted(cells, key=lambda c: (-c[2], c[0] != "quadruped_walk"))  # stable: arms and seeds keep their order
+
+    def cost(c):
+        return -c[2], ENSEMBLE_COST.get(ARMS[c[1]][1].get("ensemble", opts.ensemble), 2), c[0] != "walker_walk"
+
+    return sorted(cells, key=cost)  # stable: arms and seeds keep their order
+
+
+def prefix_source(cell: tuple, opts):
+    """The cell whose first sessions this cell's are, or None. Sessions of a fixed --reward-batch make a smaller
+    budget's sessions the first ones of the largest budget's, and nothing else in the protocol depends on the
+    budget: the same seed runs the same computation, so the cell is the first rows of that one's, not run again
+    (tests/test_feedback_efficiency.py compares the two). With --reward-batch 0 the sessions differ: run."""
+    env, arm, budget, seed = cell
+    top = max(opts.budgets)
+    sizes, top_sizes = session_sizes(budget, opts.reward_batch), session_sizes(top, opts.reward_batch)
+    return (env, arm, top, seed) if budget < top and top_sizes[: len(sizes)] == sizes else None
 
 
 def cell_path(out: Path, env: str, arm: str, budget: int, seed: int) -> Path:
@@ -507,6 +526,14 @@ def number(text: str):
         return int(text)
     except ValueError:
         return float(text)
+
+
+def write_cell(path: Path, rows: list) -> None:
+    """The CSV of a finished cell, whole or absent: a killed grid resumes cleanly."""
+    path.parent.mkdir(exist_ok=True)
+    text = ",".join(rows[0]) + "\n" + "\n".join(",".join(str(v) for v in r.values()) for r in rows) + "\n"
+    path.with_suffix(".tmp").write_text(text)
+    path.with_suffix(".tmp").replace(path)
 
 
 def read_cell(path: Path):
@@ -529,14 +556,19 @@ def check_out_dir(opts) -> None:
     path.write_text(json.dumps(mine, indent=2) + "\n")
 
 
+HELD_OUT = {}  # env -> (test pairs, their Projection): made once per worker process (PCA of quadruped pairs: 4 s)
+
+
 def run_cell(task: tuple) -> tuple:
     """One protocol run in a worker process (one torch thread: workers never fight over cores)."""
     torch.set_num_threads(1)
     env, arm, budget, seed, data, opts = task
     opts.env_name = env
-    test = test_pairs(data, opts.segment, opts.test_pairs)
+    if env not in HELD_OUT:
+        test = test_pairs(data, opts.segment, opts.test_pairs)
+        HELD_OUT[env] = test, Projection(pair_features(test))
     t = time.time()
-    rows = protocol(arm, data, budget, seed, opts, test, Projection(pair_features(test)))
+    rows = protocol(arm, data, budget, seed, opts, *HELD_OUT[env])
     return task[:4], rows, time.time() - t
 
 
@@ -563,24 +595,36 @@ def main(argv=None) -> int:
         rows = read_cell(cell_path(opts.out, *cell))
         if rows:
             results.setdefault(cell[:3], {})[cell[3]] = rows
-    todo = [cell for cell in cells if cell[3] not in results.get(cell[:3], {})]
+
+    def done(cell):
+        return cell[3] in results.get(cell[:3], {})
+
+    def derive(source, rows):  # the cells that are the first sessions of `source`, from its rows
+        for cell in cells:
+            if not done(cell) and prefix_source(cell, opts) == source:
+                results.setdefault(cell[:3], {})[cell[3]] = rows[: len(session_sizes(cell[2], opts.reward_batch))]
+                write_cell(cell_path(opts.out, *cell), results[cell[:3]][cell[3]])
+
+    todo = [cell for cell in cells if not done(cell)]
+    derived = [cell for cell in todo if prefix_source(cell, opts)]
     print(
-        f"{len(todo) + sum(map(len, results.values()))} cells, {sum(map(len, results.values()))} already in "
-        f"{opts.out}, {len(todo)} to run",
+        f"{len(cells)} cells, {len(cells) - len(todo)} already in {opts.out}, {len(todo) - len(derived)} to run, "
+        f"{len(derived)} the first sessions of a larger budget's cell",
         file=sys.stderr,
     )
     if opts.report:
         todo = []  # the tables of the finished cells only
+    for cell in cells:
+        if done(cell) and not opts.report:
+            derive(cell, results[cell[:3]][cell[3]])
+    todo = [cell for cell in todo if not done(cell) and not prefix_source(cell, opts)]
     data = {env: load_data(env, opts.data, opts.quick) for env in {cell[0] for cell in todo}}
     todo = [(*cell, data[cell[0]], opts) for cell in todo]
     with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=spawn) as pool:
         for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, todo):
             results.setdefault((env, arm, budget), {})[seed] = rows
-            path = cell_path(opts.out, env, arm, budget, seed)
-            path.parent.mkdir(exist_ok=True)
-            text = ",".join(rows[0]) + "\n" + "\n".join(",".join(str(v) for v in r.values()) for r in rows) + "\n"
-            path.with_suffix(".tmp").write_text(text)
-            path.with_suffix(".tmp").replace(path)  # whole or absent: a killed grid resumes cleanly
+            write_cell(cell_path(opts.out, env, arm, budget, seed), rows)
+            derive((env, arm, budget, seed), rows)
             print(
                 f"{env} {arm} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
                 f"({time.time() - start:.0f} s so far)",

@@ -148,13 +148,27 @@ def test_quick_mode_end_to_end(tmp_path):
     command += ["--data", str(tmp_path / "data")]
     proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    claims_arms = [arm for arm in fe.ARMS if fe.in_claims(arm)]  # also at 40 labels: the first 2 of 5 sessions
     csvs = sorted((out / "walker_walk").glob("*.csv"))
-    assert len(csvs) == len(fe.ARMS) * 2 and all(len(p.read_text().splitlines()) == 6 for p in csvs)  # 5 x 20
+    assert len(csvs) == (len(fe.ARMS) + len(claims_arms)) * 2
+    assert all(len(p.read_text().splitlines()) == (3 if "feedback40_" in p.name else 6) for p in csvs)  # sessions of 20
+    assert "10 the first sessions of a larger budget's cell" in proc.stderr
+    assert " 40 seed " not in proc.stderr  # those cells were not run again
+    alone = tmp_path / "alone"  # the derived cells are what running them on their own gives
+    arms = ["--arms", "uniform", "minmax_kmeans_literal", "--budgets", "40", "--seeds", "2"]
+    proc = subprocess.run([*command[:-4], *command[-2:], "--out", str(alone), *arms], cwd=ROOT, capture_output=True)
+    assert proc.returncode == 0 and b"walker_walk minmax_kmeans_literal 40 seed 1" in proc.stderr
+    for arm, seed in [(arm, seed) for arm in ("uniform", "minmax_kmeans_literal") for seed in (0, 1)]:
+        derived, run = (fe.read_cell(fe.cell_path(d, "walker_walk", arm, 40, seed)) for d in (out, alone))
+        strip = [{k: v for k, v in r.items() if k != "select_time"} for r in derived + run]
+        assert strip[:2] == strip[2:]
     table = (out / "results.md").read_text()
     assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in table
     rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [r[0] for r in rows] == ["| " + s for s in fe.ARMS]
-    assert rows[0][5] == "-" and all(r[5].startswith(("+", "-0")) for r in rows[1:])  # paired deltas vs uniform
+    rows = [r for r in rows if r[1] in ("40", "100")]  # the per-arm tables, not the claims
+    assert [r[0] for r in rows] == ["| " + s for s in claims_arms + list(fe.ARMS)]
+    for r in rows:  # paired deltas vs uniform at the same budget
+        assert r[5] == "-" if r[0] == "| uniform" else r[5].startswith(("+", "-0")), r
     assert all(float(r[10]) > 0 for r in rows)  # return gap of the chosen pairs
     provenance = json.loads((tmp_path / "data" / "quick" / "walker_walk" / "provenance.json").read_text())
     assert "sac_true_reward.py" in " ".join(provenance["command"]) and provenance["pretrained_step"] == 1500
