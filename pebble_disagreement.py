@@ -369,35 +369,12 @@ def orthogonal_init(m: nn.Module) -> None:
         nn.init.zeros_(m.bias)
 
 
-class ScalarHead(torch.autograd.Function):
-    """A Linear with one output, in fp32 on a bf16 input h. Autograd's backward makes h's gradient an fp32 outer
-    product (a matmul with K = 1) and then casts it to bf16; this writes the same products into bf16 at once (one
-    pass over a reward batch's activations instead of two: docs/speed.md). Everything else is autograd's."""
-
-    @staticmethod
-    def forward(ctx, h, weight, bias):
-        h32 = h.float()
-        ctx.save_for_backward(h32, weight)
-        ctx.dtype = h.dtype
-        return F.linear(h32, weight, bias)
-
-    @staticmethod
-    def backward(ctx, grad):
-        h32, weight = ctx.saved_tensors
-        grad_h = torch.mul(grad, weight[0], out=torch.empty(h32.shape, dtype=ctx.dtype, device=h32.device))
-        grad_weight = grad.reshape(1, -1) @ h32.reshape(-1, h32.shape[-1])
-        return grad_h, grad_weight, grad.reshape(-1).sum(0, keepdim=True)
-
-
 def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
     """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
     a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
     h = net[:-head](x)
     with torch.autocast(h.device.type, enabled=False):
-        linear = net[-head]
-        if h.dtype == torch.float32 or linear.out_features != 1:
-            return net[-head:](h.float())
-        return net[len(net) - head + 1 :](ScalarHead.apply(h, linear.weight, linear.bias))
+        return net[-head:](h.float())
 
 
 class Actor(nn.Module):

@@ -8,7 +8,8 @@ dm_control are imported (a user's own values win):
   CUBLAS_WORKSPACE_CONFIG  deterministic cuBLAS kernels on a GPU
   MKL_CBWR=AVX512        bitwise-reproducible multi-threaded fp32 MKL kernels on AVX-512 CPUs (same speed)
 and, on glibc, tells malloc to keep freed memory for reuse: a reward-model batch allocates tensors of megabytes,
-which glibc otherwise hands back to the system and page-faults in again at the next batch (docs/speed.md).
+which glibc otherwise hands back to the system and page-faults in again at the next batch (docs/speed.md);
+CLEANPEBBLE_MALLOC=default leaves glibc's own settings.
 """
 
 import ctypes
@@ -44,4 +45,5 @@ def _keep_freed_memory() -> None:
         libc.mallopt(option, value)
 
 
-_keep_freed_memory()
+if os.environ.get("CLEANPEBBLE_MALLOC") != "default":
+    _keep_freed_memory()

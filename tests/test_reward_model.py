@@ -1,4 +1,6 @@
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -6,6 +8,7 @@ import torch
 
 import pebble_uniform as pu
 from common.teacher import EQUAL, Teacher
+from conftest import ROOT
 
 CPU = torch.device("cpu")
 
@@ -105,29 +108,6 @@ def test_affine_stack_is_its_layers_applied_one_by_one(precision):
         assert (got - want).abs().max() <= rtol * scale, (got - want).abs().max() / scale
 
 
-def test_scalar_head_gives_autograds_outputs_and_gradients_bit_for_bit():
-    """bf16 hidden layers, an fp32 one-output head: ScalarHead's backward writes h's gradient straight into bf16,
-    which must equal autograd's fp32 outer product cast to bf16, and so must every other output and gradient."""
-    torch.manual_seed(0)
-    net = pu.reward_member(30, "leaky_relu", "tanh")
-    x, g = torch.randn(6, 50, 30), torch.randn(6, 50, 1)
-
-    def autograd_head(net, x, head):  # fp32_head as it was before ScalarHead
-        h = net[:-head](x)
-        with torch.autocast("cpu", enabled=False):
-            return net[-head:](h.float())
-
-    results = []
-    for head in (pu.fp32_head, autograd_head):
-        net.zero_grad()
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            y = head(net, x, head=2)
-        (y * g).sum().backward()
-        assert y.dtype == torch.float32
-        results.append([y.detach()] + [p.grad.clone() for p in net.parameters()])
-    assert all(torch.equal(got, want) for got, want in zip(*results))
-
-
 def test_segment_returns_sum_member_rewards_over_the_segment():
     model = pu.RewardEnsemble(4, pu.resolve(pu.Args()), CPU)
     sa = np.random.default_rng(0).normal(size=(5, 6, 4)).astype(np.float32)
@@ -210,3 +190,12 @@ def test_reward_correlation_is_over_the_pools_complete_episodes():
     true = pool.rewards[pool.episodes()].reshape(-1).astype(np.float64)
     assert len(true) == 12 and spearman == pytest.approx(1.0)
     assert pearson == pytest.approx(np.corrcoef(np.tanh(2 * true), true)[0, 1], abs=1e-6) and pearson < 0.999
+
+
+def test_reward_epoch_benchmark_times_every_variant_side_by_side():
+    command = [sys.executable, str(ROOT / "benchmarks" / "reward_epoch.py"), "--reps", "1", "--labels", "20"]
+    command += ["--epochs", "1", "--ensembles", "diverse-literal"]
+    out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300, check=True).stdout
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| diverse-literal")]
+    assert [r[1] for r in rows] == ["now", "layer by layer", "glibc malloc"]
+    assert rows[0][3] == "1.00x |" and all(float(r[2].split()[0]) > 0 for r in rows)
