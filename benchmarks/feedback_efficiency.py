@@ -46,10 +46,12 @@ Output under --out:
 import argparse
 import concurrent.futures
 import csv
+import ctypes
 import importlib
 import json
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -556,6 +558,17 @@ def check_out_dir(opts) -> None:
     path.write_text(json.dumps(mine, indent=2) + "\n")
 
 
+def worker_start(parent: int) -> None:
+    """A worker ends with its grid: Linux sends it SIGTERM when the parent dies (prctl PR_SET_PDEATHSIG), so a
+    killed grid leaves no orphan burning the cores (a resumed grid would share them with it)."""
+    try:
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: Ctrl-C still reaches the whole process group
+    if os.getppid() != parent:  # the parent died before the prctl
+        os._exit(1)
+
+
 HELD_OUT = {}  # env -> (test pairs, their Projection): made once per worker process (PCA of quadruped pairs: 4 s)
 
 
@@ -586,7 +599,9 @@ def main(argv=None) -> int:
         if not (pool_dir(env, opts.data, opts.quick) / "pool.npz").exists()
     ]
     if missing and not opts.report:
-        with concurrent.futures.ProcessPoolExecutor(min(opts.jobs, len(missing)), mp_context=spawn) as pool:
+        with concurrent.futures.ProcessPoolExecutor(
+            min(opts.jobs, len(missing)), spawn, worker_start, (os.getpid(),)
+        ) as pool:
             list(pool.map(make_pool, missing))
         print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
     results = {}  # (env, arm, budget) -> {seed: rows}
@@ -620,7 +635,7 @@ def main(argv=None) -> int:
     todo = [cell for cell in todo if not done(cell) and not prefix_source(cell, opts)]
     data = {env: load_data(env, opts.data, opts.quick) for env in {cell[0] for cell in todo}}
     todo = [(*cell, data[cell[0]], opts) for cell in todo]
-    with concurrent.futures.ProcessPoolExecutor(opts.jobs, mp_context=spawn) as pool:
+    with concurrent.futures.ProcessPoolExecutor(opts.jobs, spawn, worker_start, (os.getpid(),)) as pool:
         for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, todo):
             results.setdefault((env, arm, budget), {})[seed] = rows
             write_cell(cell_path(opts.out, env, arm, budget, seed), rows)

@@ -2,8 +2,12 @@
 
 import importlib
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -185,3 +189,41 @@ def test_quick_mode_end_to_end(tmp_path):
     assert "| uniform | 100 | 1 |" in (out / "results.md").read_text()
     other = subprocess.run([*command, "--reward-batch", "10"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert other.returncode != 0 and "holds cells run with other options" in other.stderr
+    # a grid killed by SIGTERM to its parent alone takes its workers with it: no orphan keeps the cores busy (the
+    # cells are made long, up to 500 epochs a session, so that an orphan would outlive the 10 s waited here)
+    killed = [*command[:-4], *command[-2:], "--out", str(tmp_path / "killed"), "--reward-update", "500"]
+    grid = subprocess.Popen(killed, cwd=ROOT, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while len(workers := children(grid.pid)) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(3)  # the workers import the scripts and start their cells
+    workers = children(grid.pid)
+    grid.send_signal(signal.SIGTERM)
+    grid.wait(timeout=30)
+    deadline = time.time() + 10
+    while (alive := [w for w in workers if running(w)]) and time.time() < deadline:
+        time.sleep(0.2)
+    for w in alive:
+        os.kill(w, signal.SIGKILL)
+    assert len(workers) >= 2 and not alive, f"workers {workers}, orphaned {alive}"
+
+
+def running(pid: int) -> bool:
+    """The process exists and is not a zombie (Linux /proc)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def children(pid: int) -> list:
+    """The pids whose parent is pid (Linux /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
