@@ -15,9 +15,17 @@ SMALL_FLAGS = (
     "--max-feedback 30 --reward-batch 10 --hidden-dim 64 --batch-size 64 --reset-update 10 "
     "--reward-update 20 --eval-frequency 1000 --num-eval-episodes 1"
 ).split()
+SMALL = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))  # {flag: value}: a test's variant is {**SMALL, ...}
 FEEDBACK_FLAGS = ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update")
+
+
+def argv(flags: dict) -> list:
+    """{flag: value} as a command line."""
+    return [x for kv in flags.items() for x in kv]
+
+
 # the small flag set of sac_true_reward.py, which has no feedback
-SAC_FLAGS = [x for k, v in zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]) if k not in FEEDBACK_FLAGS for x in (k, v)]
+SAC_FLAGS = argv({k: v for k, v in SMALL.items() if k not in FEEDBACK_FLAGS})
 
 
 def run_script(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:

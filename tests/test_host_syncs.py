@@ -13,11 +13,11 @@ import sys
 import torch
 import tyro
 
-from conftest import ROOT, SMALL_FLAGS
+from conftest import ROOT, SMALL, argv
 
 READS = ("item", "tolist", "numpy", "cpu", "__float__", "__int__", "__bool__", "__index__", "__array__")
 # the small flag set to one feedback session (step 1500) and 500 steps of SAC on r_hat after it
-FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]), **{"--num-train-steps": "2000", "--eval-frequency": "2000"})
+FLAGS = {**SMALL, "--num-train-steps": "2000", "--eval-frequency": "2000"}
 POLICY_STEPS = int(FLAGS["--num-train-steps"]) - int(FLAGS["--num-seed-steps"])
 
 
@@ -44,8 +44,7 @@ def test_the_only_host_read_per_env_step_is_the_action(tmp_path, monkeypatch):
     test)."""
     sys.path.insert(0, str(ROOT))
     module = __import__("pebble_uniform")
-    flags = [x for kv in FLAGS.items() for x in kv]
-    sites = reads_by_site(monkeypatch, module, [*flags, "--output-dir", str(tmp_path)])
+    sites = reads_by_site(monkeypatch, module, [*argv(FLAGS), "--output-dir", str(tmp_path)])
     assert sites, "no host read was recorded at all: the instrumentation is broken"
     per_step = {site for site, n in sites.items() if n >= POLICY_STEPS}
     assert {fn for fn, _, _ in per_step} == {"act"}, f"host reads once per env step or more: {sorted(per_step)}"

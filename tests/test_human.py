@@ -23,16 +23,15 @@ import tyro
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from common.human import Labeller, LabelStore, Session, digest, export_npz
-from conftest import ROOT, SMALL_FLAGS, read_csv, run_script
+from conftest import ROOT, SMALL, argv, read_csv, run_script
 from test_end_to_end import strip_timing
 
 sys.path.insert(0, str(ROOT))
 import pebble_uniform as pu  # noqa: E402
 
 # two sessions of 3 queries (steps 1500 and 2000): little to render, every path taken
-FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]), **{"--max-feedback": "6", "--reward-batch": "3"})
-FLAGS.update({"--num-train-steps": "2500", "--eval-frequency": "2500"})
-HUMAN_FLAGS = [x for kv in FLAGS.items() for x in kv] + ["--checkpoint-every", "1000"]
+FLAGS = {**SMALL, "--max-feedback": "6", "--reward-batch": "3", "--num-train-steps": "2500", "--eval-frequency": "2500"}
+HUMAN_FLAGS = argv({**FLAGS, "--checkpoint-every": "1000"})
 RUN = ("walker_walk", "pebble_uniform", "feedback6", "seed7")
 Q = namedtuple("Q", "sa1 sa2 r1 r2 at1 at2")
 

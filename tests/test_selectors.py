@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import SMALL_FLAGS, read_csv, run_script
+from conftest import SMALL, argv, read_csv, run_script
 
 SELECTORS = [
     "pebble_uniform",
@@ -278,14 +278,12 @@ def test_kcenter_selects_whole_candidate_pairs_by_their_states_against_the_label
 
 # the small flag set without pre-training (the variants share it verbatim; test_pretrain and test_timeline cover
 # it): sessions at 1000, 1500 and 2000, the last two by the variant's selector
-VARIANT_FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))
-VARIANT_FLAGS.update({"--num-seed-steps": "1000", "--num-unsup-steps": "0", "--num-train-steps": "2500"})
+VARIANT_FLAGS = argv({**SMALL, "--num-seed-steps": "1000", "--num-unsup-steps": "0", "--num-train-steps": "2500"})
 
 
 @pytest.mark.parametrize("name", SELECTORS[1:])
 def test_variant_runs_end_to_end_and_writes_what_the_baseline_writes(name, small_runs, tmp_path):
-    flags = [x for kv in VARIANT_FLAGS.items() for x in kv]
-    run_script(f"{name}.py", "--env", "walker_walk", "--seed", "7", *flags, "--output-dir", str(tmp_path))
+    run_script(f"{name}.py", "--env", "walker_walk", "--seed", "7", *VARIANT_FLAGS, "--output-dir", str(tmp_path))
     run = tmp_path / "walker_walk" / name / "feedback30" / "seed7"
     baseline = small_runs[0]
     assert {p.name for p in run.iterdir()} == {p.name for p in baseline.iterdir()}

@@ -23,12 +23,12 @@ import pytest
 import torch
 import tyro
 
-from conftest import ROOT, SMALL_FLAGS, read_csv
+from conftest import FEEDBACK_FLAGS, ROOT, SMALL, argv, read_csv
 
 EPISODE = 1000  # walker_walk
 # The small flag set with a budget that the last session has to clip (10 + 10 + 5 queries) and evaluations every
 # 2000 steps: one in the loop (before the session of that step), one at the end that only the final evaluation makes
-FLAGS = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]), **{"--max-feedback": "25", "--eval-frequency": "2000"})
+FLAGS = {**SMALL, "--max-feedback": "25", "--eval-frequency": "2000"}
 NUM_SEED, NUM_UNSUP, NUM_TRAIN = (int(FLAGS[f]) for f in ("--num-seed-steps", "--num-unsup-steps", "--num-train-steps"))
 NUM_INTERACT, MAX_FEEDBACK, REWARD_BATCH = (
     int(FLAGS[f]) for f in ("--num-interact", "--max-feedback", "--reward-batch")
@@ -289,8 +289,7 @@ def observed(request, tmp_path_factory):
         else ROOT / script
     )
     mod = load_script(path)
-    no_feedback_flags = ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update")
-    flags = [x for k, v in FLAGS.items() if SCRIPTS[script] or k not in no_feedback_flags for x in (k, v)]
+    flags = argv({k: v for k, v in FLAGS.items() if SCRIPTS[script] or k not in FEEDBACK_FLAGS})
     out = tmp_path_factory.mktemp("timeline")
     handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1)}
     with pytest.MonkeyPatch.context() as mp:
