@@ -952,12 +952,10 @@ def state_features(sa1: np.ndarray, sa2: np.ndarray, obs_dim: int) -> np.ndarray
     return np.concatenate([sa1[..., :obs_dim].reshape(len(sa1), width), sa2[..., :obs_dim].reshape(len(sa2), width)], 1)
 
 
-def smallest_distances(x: np.ndarray, ref: np.ndarray, chunk: int = 1024, x2=None) -> np.ndarray:
-    """For each row of x its smallest L2 distance to a row of ref (inf when ref is empty), in float64; x2, the
-    squared norms of x's rows, when the caller has them."""
+def smallest_distances(x: np.ndarray, x2: np.ndarray, ref: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """For each row of x (float64; x2 its rows' squared norms) its smallest L2 distance to a row of ref (inf when
+    ref is empty), in float64."""
     best = np.full(len(x), np.inf)
-    x = x.astype(np.float64, copy=False)
-    x2 = (x * x).sum(1) if x2 is None else x2
     for s in range(0, len(ref), chunk):
         r = ref[s : s + chunk].astype(np.float64)
         d2 = x2[:, None] + (r * r).sum(1)[None] - 2.0 * x @ r.T
@@ -969,12 +967,12 @@ def kcenter_greedy(candidates: np.ndarray, labelled: np.ndarray, n: int) -> np.n
     """Indices of n candidates, each in turn the one farthest from the labelled rows and the picks so far."""
     candidates = candidates.astype(np.float64)  # once, with the rows' squared norms, not once per pick
     norms = (candidates * candidates).sum(1)
-    nearest = smallest_distances(candidates, labelled, x2=norms)
+    nearest = smallest_distances(candidates, norms, labelled)
     picks = []
     for _ in range(n):
         nearest[picks] = -1.0  # never picked twice
         picks.append(int(np.argmax(nearest)))  # first index on ties
-        nearest = np.minimum(nearest, smallest_distances(candidates, candidates[picks[-1:]], x2=norms))
+        nearest = np.minimum(nearest, smallest_distances(candidates, norms, candidates[picks[-1:]]))
     return np.array(picks, dtype=np.int64)
 
 

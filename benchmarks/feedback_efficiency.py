@@ -46,7 +46,6 @@ Output under --out:
 import argparse
 import concurrent.futures
 import csv
-import ctypes
 import importlib
 import json
 import multiprocessing
@@ -64,6 +63,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
+from common import glibc  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
@@ -561,10 +561,9 @@ def check_out_dir(opts) -> None:
 def worker_start(parent: int) -> None:
     """A worker ends with its grid: Linux sends it SIGTERM when the parent dies (prctl PR_SET_PDEATHSIG), so a
     killed grid leaves no orphan burning the cores (a resumed grid would share them with it)."""
-    try:
-        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # not Linux: Ctrl-C still reaches the whole process group
+    libc = glibc()  # None off Linux, where Ctrl-C still reaches the whole process group
+    if libc is not None:
+        libc.prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
     if os.getppid() != parent:  # the parent died before the prctl
         os._exit(1)
 
@@ -611,35 +610,42 @@ def main(argv=None) -> int:
         if rows:
             results.setdefault(cell[:3], {})[cell[3]] = rows
 
+    derived = {}  # a largest-budget cell -> the smaller-budget cells that are its first sessions (prefix_source)
+    for cell in cells:
+        if source := prefix_source(cell, opts):
+            derived.setdefault(source, []).append(cell)
+
     def done(cell):
         return cell[3] in results.get(cell[:3], {})
 
-    def derive(source, rows):  # the cells that are the first sessions of `source`, from its rows
-        for cell in cells:
-            if not done(cell) and prefix_source(cell, opts) == source:
-                results.setdefault(cell[:3], {})[cell[3]] = rows[: len(session_sizes(cell[2], opts.reward_batch))]
-                write_cell(cell_path(opts.out, *cell), results[cell[:3]][cell[3]])
+    def record(cell, rows):  # a cell's rows, and the first sessions of them for the cells derived from it
+        results.setdefault(cell[:3], {})[cell[3]] = rows
+        write_cell(cell_path(opts.out, *cell), rows)
+        derive(cell)
+
+    def derive(source):
+        for cell in derived.get(source, []):
+            if not done(cell):
+                record(cell, results[source[:3]][source[3]][: len(session_sizes(cell[2], opts.reward_batch))])
 
     todo = [cell for cell in cells if not done(cell)]
-    derived = [cell for cell in todo if prefix_source(cell, opts)]
     print(
-        f"{len(cells)} cells, {len(cells) - len(todo)} already in {opts.out}, {len(todo) - len(derived)} to run, "
-        f"{len(derived)} the first sessions of a larger budget's cell",
+        f"{len(cells)} cells, {len(cells) - len(todo)} already in {opts.out}, "
+        f"{sum(not prefix_source(c, opts) for c in todo)} to run, "
+        f"{sum(bool(prefix_source(c, opts)) for c in todo)} the first sessions of a larger budget's cell",
         file=sys.stderr,
     )
     if opts.report:
         todo = []  # the tables of the finished cells only
-    for cell in cells:
-        if done(cell) and not opts.report:
-            derive(cell, results[cell[:3]][cell[3]])
+    else:
+        for source in filter(done, list(derived)):  # the first sessions of the cells finished before
+            derive(source)
     todo = [cell for cell in todo if not done(cell) and not prefix_source(cell, opts)]
     data = {env: load_data(env, opts.data, opts.quick) for env in {cell[0] for cell in todo}}
     todo = [(*cell, data[cell[0]], opts) for cell in todo]
     with concurrent.futures.ProcessPoolExecutor(opts.jobs, spawn, worker_start, (os.getpid(),)) as pool:
         for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, todo):
-            results.setdefault((env, arm, budget), {})[seed] = rows
-            write_cell(cell_path(opts.out, env, arm, budget, seed), rows)
-            derive((env, arm, budget, seed), rows)
+            record((env, arm, budget, seed), rows)
             print(
                 f"{env} {arm} {budget} seed {seed}: accuracy {rows[-1]['accuracy']:.3f} in {seconds:.0f} s "
                 f"({time.time() - start:.0f} s so far)",

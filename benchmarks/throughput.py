@@ -220,9 +220,8 @@ def bench_env(env_name: str, reps: int, device: torch.device) -> tuple:
             w.extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
         while w.pool.complete < 1:
             w.extras(rng.uniform(-1, 1, act_dim).astype(np.float32))
-        w.pool.complete = (
-            w.pool.slots - 1
-        )  # pretend the pool is full (100 episodes): sampling cost does not depend on it
+        # pretend the pool is full (100 episodes): sampling cost does not depend on it
+        w.pool.complete = w.pool.slots - 1
 
         def session_sampling():
             q = pu.sample_uniform(w.pool, args.reward_batch, args, rng)

@@ -35,15 +35,15 @@ if _cpu_has("avx512f"):
 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # needed by deterministic cuBLAS kernels
 
 
-def _keep_freed_memory() -> None:
-    """glibc's mallopt: M_TRIM_THRESHOLD (-1) 1 GiB, M_TOP_PAD (-2) 64 MiB, M_MMAP_THRESHOLD (-3) its 32 MiB maximum."""
+def glibc():
+    """The C library through ctypes, or None where it is not glibc (macOS, musl)."""
     try:
-        libc = ctypes.CDLL("libc.so.6")
+        return ctypes.CDLL("libc.so.6")
     except OSError:
-        return  # not glibc (macOS, musl): nothing to tune
+        return None
+
+
+# glibc's mallopt: M_TRIM_THRESHOLD (-1) 1 GiB, M_TOP_PAD (-2) 64 MiB, M_MMAP_THRESHOLD (-3) its 32 MiB maximum
+if os.environ.get("CLEANPEBBLE_MALLOC") != "default" and (libc := glibc()) is not None:
     for option, value in ((-1, 1 << 30), (-2, 64 << 20), (-3, 32 << 20)):
         libc.mallopt(option, value)
-
-
-if os.environ.get("CLEANPEBBLE_MALLOC") != "default":
-    _keep_freed_memory()

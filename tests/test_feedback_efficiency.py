@@ -156,7 +156,7 @@ def test_quick_mode_end_to_end(tmp_path):
     csvs = sorted((out / "walker_walk").glob("*.csv"))
     assert len(csvs) == (len(fe.ARMS) + len(claims_arms)) * 2
     assert all(len(p.read_text().splitlines()) == (3 if "feedback40_" in p.name else 6) for p in csvs)  # sessions of 20
-    assert "10 the first sessions of a larger budget's cell" in proc.stderr
+    assert f"{len(claims_arms) * 2} the first sessions of a larger budget's cell" in proc.stderr
     assert " 40 seed " not in proc.stderr  # those cells were not run again
     alone = tmp_path / "alone"  # the derived cells are what running them on their own gives
     arms = ["--arms", "uniform", "minmax_kmeans_literal", "--budgets", "40", "--seeds", "2"]
