@@ -702,17 +702,57 @@ class AffineStack(nn.Sequential):
         return F.linear(x, (h[1:] - h[0]).T, h[0])
 
 
+class Dropout(nn.Dropout):
+    """nn.Dropout whose CPU mask takes 16 random bits per element, four from each 64-bit draw of torch's generator
+    (its CPU bernoulli_ makes one draw per element, several times slower: docs/speed.md). An element is kept with
+    probability round(65536 (1 - p)) / 65536 (0.8000031 for p = 0.2) and scaled by 1 / (1 - p). Other devices use
+    nn.Dropout's own kernel."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or x.device.type != "cpu" or not 0 < self.p < 1:
+            return super().forward(x)
+        words = torch.randint(-(2**63), 2**63 - 1, (-(-x.numel() // 4),), dtype=torch.int64)  # all 64 bits random
+        keep = words.view(torch.int16)[: x.numel()].view(x.shape) < round(65536 * (1 - self.p)) - 32768
+        return x * keep.to(x.dtype).mul_(1 / (1 - self.p))
+
+
+class PReLU(nn.PReLU):
+    """nn.PReLU with one slope whose CPU backward is leaky_relu's with that slope (torch's own bf16 PReLU backward
+    is over ten times slower than its forward here). The same gradients, bit for bit (tests/test_reward_model.py).
+    Other devices, or one slope per channel, use nn.PReLU's own."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type != "cpu" or self.weight.numel() != 1:
+            return super().forward(x)
+        return ScalarPReLU.apply(x, self.weight)
+
+
+class ScalarPReLU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        slope = weight.to(x.dtype)  # what autocast hands nn.PReLU
+        ctx.save_for_backward(x, slope)
+        ctx.weight_dtype = weight.dtype
+        return F.prelu(x, slope)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple:
+        x, slope = ctx.saved_tensors
+        grad_x = torch.ops.aten.leaky_relu_backward(grad, x, slope.item(), False)  # .item(): CPU only, no sync
+        return grad_x, (grad * x.clamp(max=0)).sum().reshape(slope.shape).to(ctx.weight_dtype)
+
+
 def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
     layers, d = [], in_dim
     for _ in range(REWARD_DEPTH * (3 if arch.startswith("deep") else 1)):
         if arch == "weight_norm_prelu":
-            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), nn.PReLU()]
+            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), PReLU()]
         elif arch.endswith("_linear"):  # the listing as written: no nonlinearity between the layers
-            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([nn.Dropout(0.2)] if arch == "dropout_linear" else [])
+            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([Dropout(0.2)] if arch == "dropout_linear" else [])
         else:
             layers += [nn.Linear(d, REWARD_HIDDEN), nn.LeakyReLU()]
             if arch == "dropout":
-                layers.append(nn.Dropout(0.2))
+                layers.append(Dropout(0.2))
         d = REWARD_HIDDEN
     if arch == "deep_linear":
         layers = [AffineStack(*layers)]

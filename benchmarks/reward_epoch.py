@@ -6,6 +6,8 @@ stored pairs, one thread, bf16, side by side with each speed-up taken out in tur
 Variants (each timed in a fresh process, interleaved over the repetitions so that machine drift hits all alike):
   now             the scripts as they are
   layer by layer  the literal deep net's nine linear layers applied one by one (AffineStack's layers, not its map)
+  torch dropout   nn.Dropout's own CPU mask (bernoulli_, one generator draw per element) instead of the scripts'
+  torch PReLU     nn.PReLU's own backward instead of the scripts' (leaky_relu's backward with the slope)
   glibc malloc    CLEANPEBBLE_MALLOC=default: glibc hands freed megabyte tensors back to the system
 """
 
@@ -20,8 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = {
     "pebble": ["now", "glibc malloc"],
-    "diverse": ["now", "glibc malloc"],
-    "diverse-literal": ["now", "layer by layer", "glibc malloc"],
+    "diverse": ["now", "torch dropout", "torch PReLU", "glibc malloc"],
+    "diverse-literal": ["now", "layer by layer", "torch dropout", "torch PReLU", "glibc malloc"],
 }
 
 
@@ -34,8 +36,9 @@ def child(ensemble: str, variant: str, labels: int, dim: int, epochs: int) -> fl
     import pebble_uniform as pu
 
     torch.set_num_threads(1)
-    if variant == "layer by layer":
-        pu.AffineStack.forward = torch.nn.Sequential.forward
+    undo = {"layer by layer": pu.AffineStack, "torch dropout": pu.Dropout, "torch PReLU": pu.PReLU}
+    if variant in undo:  # the speed-up's module runs its torch base class's forward
+        undo[variant].forward = undo[variant].__base__.forward
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     args = pu.resolve(pu.Args(ensemble=ensemble, precision="bf16"))

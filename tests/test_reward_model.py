@@ -108,6 +108,46 @@ def test_affine_stack_is_its_layers_applied_one_by_one(precision):
         assert (got - want).abs().max() <= rtol * scale, (got - want).abs().max() / scale
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_prelu_is_torchs_bit_for_bit(precision):
+    """The scripts' PReLU (leaky_relu's backward on CPU) gives nn.PReLU's outputs and gradients, bit for bit, for
+    the input and for the slope, zeros and both signs of the slope included, under autocast as in training."""
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(30, 256)
+    x = torch.randn(64, 50, 30)
+    x[0, 0] = 0  # pre-activations exactly at the kink
+    g = torch.randn(64, 50, 256)
+    for slope in (0.25, -0.7):
+        results = []
+        for prelu in (pu.PReLU(init=slope), torch.nn.PReLU(init=slope)):
+            linear.zero_grad()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                y = prelu(linear(x))
+            (y.float() * g).sum().backward()
+            results.append([y.detach(), prelu.weight.grad, linear.weight.grad.clone(), linear.bias.grad.clone()])
+        assert all(torch.equal(got, want) for got, want in zip(*results)), slope
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_dropout_keeps_each_element_with_probability_1_minus_p(dtype):
+    """The scripts' Dropout on CPU: each output is 0 or x / (1 - p); the kept fraction is 1 - p within five
+    standard errors in each of the four 16-bit lanes of a 64-bit draw (a draw whose top bit is never set fails
+    the fourth); the gradient is the same mask; seeded, it repeats; evaluation mode and p = 0 are the identity."""
+    drop = pu.Dropout(0.2)
+    x = (torch.rand(1001, 999) + 0.5).to(dtype).requires_grad_()  # 999,999 elements: not a multiple of 4
+    torch.manual_seed(1)
+    y = drop(x)
+    kept = y.detach() != 0
+    assert torch.equal(y.detach()[kept], (x.detach() * 1.25)[kept])
+    lanes = kept.flatten()[: 4 * (x.numel() // 4)].view(-1, 4).double().mean(0)
+    assert ((lanes - 0.8).abs() < 5 * math.sqrt(0.8 * 0.2 / (x.numel() / 4))).all(), lanes
+    y.backward(torch.ones_like(y))
+    assert torch.equal(x.grad, kept.to(dtype) * 1.25)
+    torch.manual_seed(1)
+    assert torch.equal(drop(x).detach(), y.detach()) and not torch.equal(drop(x).detach(), y.detach())
+    assert torch.equal(drop.eval()(x), x) and torch.equal(pu.Dropout(0.0)(x), x)
+
+
 def test_segment_returns_sum_member_rewards_over_the_segment():
     model = pu.RewardEnsemble(4, pu.resolve(pu.Args()), CPU)
     sa = np.random.default_rng(0).normal(size=(5, 6, 4)).astype(np.float32)
@@ -197,5 +237,5 @@ def test_reward_epoch_benchmark_times_every_variant_side_by_side():
     command += ["--epochs", "1", "--ensembles", "diverse-literal"]
     out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300, check=True).stdout
     rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| diverse-literal")]
-    assert [r[1] for r in rows] == ["now", "layer by layer", "glibc malloc"]
+    assert [r[1] for r in rows] == ["now", "layer by layer", "torch dropout", "torch PReLU", "glibc malloc"]
     assert rows[0][3] == "1.00x |" and all(float(r[2].split()[0]) > 0 for r in rows)
