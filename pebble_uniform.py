@@ -754,10 +754,11 @@ def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
             if arch == "dropout":
                 layers.append(Dropout(0.2))
         d = REWARD_HIDDEN
-    if arch == "deep_linear":
+    layers.append(nn.Linear(d, 1))
+    if arch == "deep_linear":  # the output layer too: one affine map of (s, a), in fp32 (fp32_head's last two)
         layers = [AffineStack(*layers)]
     out = {"tanh": nn.Tanh, "sig": nn.Sigmoid, "relu": nn.ReLU}[activation]()
-    return nn.Sequential(*layers, nn.Linear(d, 1), out)
+    return nn.Sequential(*layers, out)
 
 
 class RewardEnsemble(nn.Module):

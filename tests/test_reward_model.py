@@ -72,13 +72,16 @@ def test_diverse_literal_is_figure_17_as_written():
     wn, drop, deep = model.members
     assert sum(isinstance(x, torch.nn.PReLU) for x in wn) == 3
     assert [type(x).__name__ for x in drop] == ["Linear", "Dropout"] * 3 + ["Linear", "Tanh"]
-    assert [type(x).__name__ for x in deep] == ["AffineStack", "Linear", "Tanh"]
-    assert [type(x).__name__ for x in deep[0]] == ["Linear"] * 9
+    assert [type(x).__name__ for x in deep] == ["AffineStack", "Tanh"]
+    assert [type(x).__name__ for x in deep[0]] == ["Linear"] * 10 and deep[0][-1].out_features == 1
     with torch.no_grad():  # linear: the pre-activation output of a mix is the mix of the outputs
         a, b = torch.randn(5, 30), torch.randn(5, 30)
         deep.eval()
         f = deep[:-1]  # the member without its output activation
         assert torch.allclose(f(0.3 * a + 0.7 * b), 0.3 * f(a) + 0.7 * f(b), atol=1e-5)
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # the whole affine map is the fp32 head: no bf16 in it
+            r = pu.fp32_head(deep, a, head=2)
+        assert torch.equal(r, deep(a))
     x = torch.randn(7, 30)
     assert not torch.equal(model.predict(x), model.predict(x))
     sa = np.random.default_rng(0).normal(size=(4, 5, 30)).astype(np.float32)
