@@ -698,7 +698,7 @@ ENSEMBLES = {
 class AffineStack(nn.Sequential):
     """Linear layers with nothing between them (the listing's deep net as written) make one affine map x A + c,
     applied as one: A and c are the layers run in fp32 on the in_dim + 1 rows [0; I], then each row costs one
-    matmul instead of nine. The same function and gradients up to rounding (tests/test_reward_model.py)."""
+    matmul instead of one per layer. The same function and gradients up to rounding (tests/test_reward_model.py)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d = self[0].in_features
@@ -733,6 +733,8 @@ class PReLU(nn.PReLU):
 
 
 class ScalarPReLU(torch.autograd.Function):
+    """PReLU with one slope: torch's forward; backward leaky_relu's at the slope, and the slope's gradient."""
+
     @staticmethod
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         slope = weight.to(x.dtype)  # what autocast hands nn.PReLU

@@ -5,7 +5,7 @@ stored pairs, one thread, bf16, side by side with each speed-up taken out in tur
 
 Variants (each timed in a fresh process, interleaved over the repetitions so that machine drift hits all alike):
   now             the scripts as they are
-  layer by layer  the literal deep net's nine linear layers applied one by one (AffineStack's layers, not its map)
+  layer by layer  the literal deep net's ten linear layers one by one, in fp32 (AffineStack's layers, not its map)
   torch dropout   nn.Dropout's own CPU mask (bernoulli_, one generator draw per element) instead of the scripts'
   torch PReLU     nn.PReLU's own backward instead of the scripts' (leaky_relu's backward with the slope)
   glibc malloc    CLEANPEBBLE_MALLOC=default: glibc hands freed megabyte tensors back to the system
