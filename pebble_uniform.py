@@ -732,16 +732,15 @@ class ScalarPReLU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        slope = weight.to(x.dtype)  # what autocast hands nn.PReLU
-        ctx.save_for_backward(x, slope)
-        ctx.weight_dtype = weight.dtype
-        return F.prelu(x, slope)
+        ctx.save_for_backward(x, weight)
+        return F.prelu(x, weight.to(x.dtype))  # the slope in x's dtype: what autocast hands nn.PReLU
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple:
-        x, slope = ctx.saved_tensors
+        x, weight = ctx.saved_tensors
+        slope = weight.to(x.dtype)
         grad_x = torch.ops.aten.leaky_relu_backward(grad, x, slope.item(), False)  # .item(): CPU only, no sync
-        return grad_x, (grad * x.clamp(max=0)).sum().reshape(slope.shape).to(ctx.weight_dtype)
+        return grad_x, (grad * x.clamp(max=0)).sum().reshape(weight.shape).to(weight.dtype)
 
 
 def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:

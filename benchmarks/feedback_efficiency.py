@@ -629,10 +629,10 @@ def main(argv=None) -> int:
                 record(cell, results[source[:3]][source[3]][: len(session_sizes(cell[2], opts.reward_batch))])
 
     todo = [cell for cell in cells if not done(cell)]
+    prefixes = sum(bool(prefix_source(cell, opts)) for cell in todo)
     print(
-        f"{len(cells)} cells, {len(cells) - len(todo)} already in {opts.out}, "
-        f"{sum(not prefix_source(c, opts) for c in todo)} to run, "
-        f"{sum(bool(prefix_source(c, opts)) for c in todo)} the first sessions of a larger budget's cell",
+        f"{len(cells)} cells, {len(cells) - len(todo)} already in {opts.out}, {len(todo) - prefixes} to run, "
+        f"{prefixes} the first sessions of a larger budget's cell",
         file=sys.stderr,
     )
     if opts.report:

@@ -24,8 +24,12 @@ def argv(flags: dict) -> list:
     return [x for kv in flags.items() for x in kv]
 
 
-# the small flag set of sac_true_reward.py, which has no feedback
-SAC_FLAGS = argv({k: v for k, v in SMALL.items() if k not in FEEDBACK_FLAGS})
+def without_feedback(flags: dict) -> dict:
+    """flags without the feedback ones: what sac_true_reward.py, which asks for no feedback, takes."""
+    return {k: v for k, v in flags.items() if k not in FEEDBACK_FLAGS}
+
+
+SAC_FLAGS = argv(without_feedback(SMALL))  # the small flag set of sac_true_reward.py
 
 
 def run_script(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:

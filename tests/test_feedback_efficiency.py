@@ -148,8 +148,9 @@ def test_the_benchmark_runs_the_scripts_own_selection_functions(linear_pool, mon
 
 def test_quick_mode_end_to_end(tmp_path):
     out = tmp_path / "out"
-    command = [sys.executable, str(ROOT / "benchmarks" / "feedback_efficiency.py"), "--quick", "--out", str(out)]
-    command += ["--data", str(tmp_path / "data")]
+    quick = [sys.executable, str(ROOT / "benchmarks" / "feedback_efficiency.py"), "--quick"]
+    quick += ["--data", str(tmp_path / "data")]  # a grid of the quick pools, into the --out given after it
+    command = [*quick, "--out", str(out)]
     proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     claims_arms = [arm for arm in fe.ARMS if fe.in_claims(arm)]  # also at 40 labels: the first 2 of 5 sessions
@@ -160,7 +161,7 @@ def test_quick_mode_end_to_end(tmp_path):
     assert " 40 seed " not in proc.stderr  # those cells were not run again
     alone = tmp_path / "alone"  # the derived cells are what running them on their own gives
     arms = ["--arms", "uniform", "minmax_kmeans_literal", "--budgets", "40", "--seeds", "2"]
-    proc = subprocess.run([*command[:-4], *command[-2:], "--out", str(alone), *arms], cwd=ROOT, capture_output=True)
+    proc = subprocess.run([*quick, "--out", str(alone), *arms], cwd=ROOT, capture_output=True)
     assert proc.returncode == 0 and b"walker_walk minmax_kmeans_literal 40 seed 1" in proc.stderr
     for arm, seed in [(arm, seed) for arm in ("uniform", "minmax_kmeans_literal") for seed in (0, 1)]:
         derived, run = (fe.read_cell(fe.cell_path(d, "walker_walk", arm, 40, seed)) for d in (out, alone))
@@ -191,7 +192,7 @@ def test_quick_mode_end_to_end(tmp_path):
     assert other.returncode != 0 and "holds cells run with other options" in other.stderr
     # a grid killed by SIGTERM to its parent alone takes its workers with it: no orphan keeps the cores busy (the
     # cells are made long, up to 500 epochs a session, so that an orphan would outlive the 10 s waited here)
-    killed = [*command[:-4], *command[-2:], "--out", str(tmp_path / "killed"), "--reward-update", "500"]
+    killed = [*quick, "--out", str(tmp_path / "killed"), "--reward-update", "500"]
     grid = subprocess.Popen(killed, cwd=ROOT, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
     while len(workers := children(grid.pid)) < 2 and time.time() < deadline:

@@ -23,7 +23,7 @@ import pytest
 import torch
 import tyro
 
-from conftest import FEEDBACK_FLAGS, ROOT, SMALL, argv, read_csv
+from conftest import ROOT, SMALL, argv, read_csv, without_feedback
 
 EPISODE = 1000  # walker_walk
 # The small flag set with a budget that the last session has to clip (10 + 10 + 5 queries) and evaluations every
@@ -289,7 +289,7 @@ def observed(request, tmp_path_factory):
         else ROOT / script
     )
     mod = load_script(path)
-    flags = argv({k: v for k, v in FLAGS.items() if SCRIPTS[script] or k not in FEEDBACK_FLAGS})
+    flags = argv(FLAGS if SCRIPTS[script] else without_feedback(FLAGS))
     out = tmp_path_factory.mktemp("timeline")
     handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1)}
     with pytest.MonkeyPatch.context() as mp:
