@@ -9,162 +9,45 @@ reward_model.py:579-599; ties broken by candidate order). A reference for the di
 keeps BPref's ensemble (--ensemble pebble).
 """
 
-import collections
 import dataclasses
-import json
 import math
-import platform
-import signal
-import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Annotated, Literal, NamedTuple, Optional, Tuple, Union
+from typing import Annotated, Literal, NamedTuple, Optional, Union
 
-import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
+import common  # noqa: F401  (sets MKL_CBWR before torch is imported)
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from common import checkpoint
-from common.env import DMCEnv
-from common.human import Labeller, LabelStore
-from common.logger import Console, RunLogger, write_mp4
-from common.rundir import (
-    DONE,
-    KEPT_ON_RESTART,
-    check_flags,
-    create_run_dir,
-    plan_run_dir,
-    run_dir_for,
-    save_torch,
-    write_json,
-)
+from common import speed
+from common.checkpoint import Stateful
+from common.config import FeedbackArgs, check_positive, from_preset, pretrain_end, resolve
+from common.env import EVAL_SEED_OFFSET, DMCEnv
+from common.harness import Run
+from common.logger import UpdateMetrics
+from common.metrics import average_ranks, pearson
 from common.seeding import seed_everything
+from common.speed import fp32, to_device
 from common.teacher import EQUAL, Teacher
 
-
-# Values the dissertation's section 4.1 commands give (BPref's scripts): "as the experiments progress only the
-# max_feedback parameter was changed", so reward_batch stays 100 whatever the budget (500 labels: 5 sessions).
-# Other envs use BPref's yaml defaults.
-PRESETS = {
-    "walker_walk": dict(
-        actor_lr=5e-4,
-        critic_lr=5e-4,
-        num_train_steps=500_000,
-        num_interact=20_000,
-        max_feedback=1000,
-        reward_batch=100,
-        reward_update=50,
-        num_unsup_steps=9000,
-    ),
-    "quadruped_walk": dict(
-        actor_lr=1e-4,
-        critic_lr=1e-4,
-        num_train_steps=1_000_000,
-        num_interact=30_000,
-        max_feedback=1000,
-        reward_batch=100,
-        reward_update=50,
-        num_unsup_steps=9000,
-    ),
-}
-YAML_DEFAULTS = dict(
-    actor_lr=1e-4,
-    critic_lr=1e-4,
-    num_train_steps=1_000_000,
-    num_interact=5000,
-    max_feedback=1400,
-    reward_update=200,
-    num_unsup_steps=5000,
-    hidden_dim=1024,
-    batch_size=1024,
-)
-# --preset small: PEBBLE at a scale one CPU core runs in minutes (docs/learning.md). It sets only what differs from
-# the paper scale; the seed steps (1000), the evaluation (every 10k steps, 10 episodes) and the env's learning rates
-# stay as they are, the replay capacity follows num_train_steps (60k), and any flag given on the command line wins.
-SMALL = dict(
-    hidden_dim=256,
-    batch_size=256,
-    num_train_steps=60_000,
-    num_unsup_steps=9000,
-    num_interact=6000,
-    max_feedback=180,
-    reward_batch=20,
-    reward_update=50,
-)
-
-
-def from_preset(name: str, other: str = ""):
-    """tyro annotation of a flag whose default comes from the presets: --help shows each env's value, the other
-    tasks' default (`other` where that is derived from other flags) and --preset small's value."""
-    default = other or str(YAML_DEFAULTS[name])
-    values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
-    hint = ", ".join(values + [f"other tasks {default}"]) if values else default
-    if name in SMALL:
-        hint += f"; --preset small: {SMALL[name]}"
-    return tyro.conf.arg(
-        metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
-        help_behavior_hint=f"(default: {hint})",
-    )
+# Numbers BPref hard-codes (docs/algorithm.md), named once
+QUERY_POOL_EPISODES = 100  # reward_model.py max_size: queries come from the last 100 complete episodes (a FIFO)
+REWARD_MINIBATCH = 128  # reward_model.py train_batch_size, whatever reward_batch is
+REWARD_STOP_ACCURACY = 0.97  # train_PEBBLE.py learn_reward: reward training stops once the mean accuracy exceeds it
+DROPOUT = 0.2  # the dissertation's listing (figure 17): the dropout net's rate
+# Rows per pass of the batched reward and k-NN computations: memory bounds, not maths (BPref's are 200 and 500;
+# docs/speed.md measured these on the CPU)
+RELABEL_CHUNK, KNN_CHUNK, SEGMENT_CHUNK_ROWS = 4096, 32768, 10_000
 
 
 @dataclass
-class Args:
-    env: str = "walker_walk"
-    """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
-    seed: int = 1
-    """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
-    preset: Literal["paper", "small"] = "paper"
-    """scale: paper (the dissertation's section 4.1 commands on walker_walk and quadruped_walk,
-    BPref's defaults on other envs) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions
-    of 20: minutes on one CPU core)"""
-    output_dir: str = "runs"
-    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
-    tag: str = ""
-    """optional suffix of the variant directory, to keep runs with other flags apart"""
-    overwrite: bool = False
-    """replace an existing run directory"""
-    resume: Literal["auto", "never"] = "auto"
-    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
-    checkpoint_every: int = 20000
-    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
-    keep_checkpoints: bool = False
-    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (otherwise they go once DONE is written)"""
-    progress_every: float = 300.0
-    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
-    cuda: bool = True
-    """use the GPU when one is available"""
-    torch_deterministic: bool = True
-    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
-    num_threads: int = 0
-    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
-    teacher: Literal["oracle", "human", "replay"] = "oracle"
-    """who answers the queries: the simulated B-Pref teacher (the --teacher-* flags), a person in the browser
-    page this run serves (docs/human-labelling.md), or the answers stored in --labels"""
-    labels: str = ""
-    """--teacher replay: the label store (an earlier run's labels.jsonl) that answers this run's queries"""
-    preload_labels: Tuple[str, ...] = ()
-    """label stores whose labelled pairs start the preference buffer (a reusable preference data set)"""
-    show_queries: bool = False
-    """with --teacher oracle: render each session's clips, serve the page and store the oracle's answers as a
-    person's would be, without waiting"""
-    label_host: str = "127.0.0.1"
-    """address the labelling page binds (a cluster node's page is reached by SSH port forwarding)"""
-    label_port: int = 0
-    """port of the labelling page (0: a free one; the URL is printed)"""
-    capture_video: bool = False
-    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF to TensorBoard)"""
-    compile: bool = False
-    """torch.compile the SAC update, the actor's acting path and the reward ensemble's forward (the same numbers
-    as eager within float rounding; docs/speed.md measures what it gains)"""
-    cudagraphs: bool = False
-    """with --compile on CUDA: also capture the compiled SAC update in CUDA graphs (reduce-overhead)"""
-    # Algorithm specific arguments
+class Args(FeedbackArgs):
+    """PEBBLE's flags; the run's own (env, seed, preset, run directory, device, precision, who labels, the teacher)
+    are FeedbackArgs' (common/config.py). docs/flags.md lists every flag."""
+
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
     num_unsup_steps: Annotated[Optional[int], from_preset("num_unsup_steps")] = None
@@ -190,16 +73,6 @@ class Args:
     """members of the reward ensemble"""
     activation: Literal["tanh", "sig", "relu"] = "tanh"
     """output activation of every reward-ensemble member"""
-    teacher_beta: float = -1.0
-    """teacher rationality (Bradley-Terry temperature); <= 0 gives a perfectly rational teacher"""
-    teacher_gamma: float = 1.0
-    """myopic teacher discount (1: not myopic)"""
-    teacher_eps_mistake: float = 0.0
-    """probability that the teacher flips a label"""
-    teacher_eps_skip: float = 0.0
-    """skip-threshold factor of the mean segment return (0: never skip)"""
-    teacher_eps_equal: float = 0.0
-    """equal-threshold factor of the mean segment return (0: never 'equal')"""
     actor_lr: Annotated[Optional[float], from_preset("actor_lr")] = None
     """actor Adam learning rate"""
     critic_lr: Annotated[Optional[float], from_preset("critic_lr")] = None
@@ -240,26 +113,10 @@ class Args:
     # ============================== VARIANT ARGS: end ================================
 
 
-VARIANT = Path(__file__).stem
-
-
-def resolve(args: Args) -> Args:
-    """Fills every flag the user did not give: --preset small, then the env's preset, then BPref's defaults, then
-    derived values."""
-    for values in (SMALL if args.preset == "small" else {}, PRESETS.get(args.env, {}), YAML_DEFAULTS):
-        args = dataclasses.replace(args, **{k: v for k, v in values.items() if getattr(args, k) is None})
-    if args.reward_batch is None:
-        args = dataclasses.replace(args, reward_batch=args.max_feedback // 10)
-    if args.replay_buffer_capacity is None:
-        args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
-    return args
-
-
 def session_schedule(args: Args) -> list:
-    """(step, queries) of every feedback session the run will hold: the first at num_seed_steps + num_unsup_steps
-    (never clipped), then every num_interact steps while the budget lasts, the last one clipped to what is left."""
-    step = args.num_seed_steps + args.num_unsup_steps
-    total = args.reward_batch
+    """(step, queries) of every feedback session the run will hold: the first when pre-training ends (never clipped),
+    then every num_interact steps while the budget lasts, the last one clipped to what is left."""
+    step, total = pretrain_end(args), args.reward_batch
     sessions = [(step, args.reward_batch)]
     while total < args.max_feedback and step + args.num_interact < args.num_train_steps:
         step += args.num_interact
@@ -269,35 +126,13 @@ def session_schedule(args: Args) -> list:
 
 
 def validate(args: Args, episode_length: int) -> None:
-    """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
-    for name in (
-        "num_train_steps",
-        "num_interact",
-        "max_feedback",
-        "reward_update",
-        "segment",
-        "large_batch",
-        "ensemble_size",
-        "batch_size",
-        "hidden_dim",
-        "hidden_depth",
-        "top_k",
-        "eval_frequency",
-        "num_eval_episodes",
-        "replay_buffer_capacity",
-        "critic_target_update_frequency",
-        "checkpoint_every",
-    ):
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
-        raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
-    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads"):
-        if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    """Raises ValueError with a one-line message for a PEBBLE flag that cannot give a sensible run (the run's own
+    flags are checked by common.config.validate_run)."""
+    positive = ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch")
+    positive += ("ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency")
+    positive += ("num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency")
+    positive += ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature")
+    check_positive(args, positive, nonnegative=("num_seed_steps", "num_unsup_steps", "reset_update"))
     if args.reward_batch <= 0:
         raise ValueError(
             f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)"
@@ -309,12 +144,7 @@ def validate(args: Args, episode_length: int) -> None:
         )
     if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
         raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
-    if not 0 < args.teacher_gamma <= 1:
-        raise ValueError(f"--teacher-gamma must be in (0, 1], got {args.teacher_gamma}")
-    for name in ("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal"):
-        if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    first = args.num_seed_steps + args.num_unsup_steps
+    first = pretrain_end(args)
     if first >= args.num_train_steps:
         raise ValueError(
             f"the first feedback session (step num_seed_steps + num_unsup_steps = {first}) must come "
@@ -337,15 +167,6 @@ def validate(args: Args, episode_length: int) -> None:
         )
     if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
         raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
-    if (args.teacher == "replay") != bool(args.labels):
-        raise ValueError("--teacher replay needs --labels PATH, and --labels needs --teacher replay")
-    for path in ((args.labels,) if args.labels else ()) + args.preload_labels:
-        if not Path(path).is_file():
-            raise ValueError(f"label store {path} does not exist")
-    if args.show_queries and args.teacher != "oracle":
-        raise ValueError("--show-queries shows the oracle's labelling; --teacher human shows every query anyway")
-    if not 0 <= args.label_port <= 65535:
-        raise ValueError(f"--label-port must be in [0, 65535], got {args.label_port}")
     validate_selection(args)  # the variant's own flags (its query-selection region)
 
 
@@ -356,11 +177,12 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
+    """ReLU MLP; its output layer stays fp32 under bf16 autocast (common.speed.fp32)."""
     layers, d = [], in_dim
     for _ in range(depth):
         layers += [nn.Linear(d, hidden), nn.ReLU()]
         d = hidden
-    layers.append(nn.Linear(d, out_dim))
+    layers.append(fp32(nn.Linear(d, out_dim)))
     return nn.Sequential(*layers)
 
 
@@ -368,14 +190,6 @@ def orthogonal_init(m: nn.Module) -> None:
     if isinstance(m, nn.Linear):
         nn.init.orthogonal_(m.weight)
         nn.init.zeros_(m.bias)
-
-
-def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
-    """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
-    a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
-    h = net[:-head](x)
-    with torch.autocast(h.device.type, enabled=False):
-        return net[-head:](h.float())
 
 
 class Actor(nn.Module):
@@ -387,7 +201,7 @@ class Actor(nn.Module):
         self.apply(orthogonal_init)
 
     def forward(self, obs):
-        mu, raw = fp32_head(self.net, obs).chunk(2, dim=-1)
+        mu, raw = self.net(obs).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
         return mu, log_std
 
@@ -410,34 +224,19 @@ class DoubleQ(nn.Module):
 
     def forward(self, obs, act):
         x = torch.cat([obs, act], dim=-1)
-        return fp32_head(self.q1, x), fp32_head(self.q2, x)
+        return self.q1(x), self.q2(x)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
-def compiled(fn, args: Args, **options):
-    """fn through torch.compile with --compile, else fn itself. Random draws stay eager's (fallback_random): a
-    compiled run samples what an eager run samples and differs from it by float rounding only."""
-    if not args.compile:
-        return fn
-    torch._inductor.config.fallback_random = True
-    return torch.compile(fn, **options)
-
-
-def to_device(x: np.ndarray, device: torch.device) -> torch.Tensor:
-    """A host array on the training device. On CUDA through pinned memory without blocking: the copy is queued
-    behind the work already on the stream and the host goes on, so an env step costs no round trip but the
-    action's (PyTorch's pinned-memory cache keeps the block until its copy is done)."""
-    x = torch.from_numpy(np.asarray(x))
-    return x.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else x
-
-
 # ----------------------------------------------------------------------------------------------
 # SAC
 # ----------------------------------------------------------------------------------------------
-class SAC:
+class SAC(Stateful):
+    STATE = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt", "log_alpha")
+
     def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
         self.args = args
         self.device = device
@@ -449,11 +248,6 @@ class SAC:
         self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
         self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
-        # --compile: the losses' forward and backward (the fused optimiser steps stay as they are) and the policy
-        mode = "reduce-overhead" if args.cudagraphs else None  # CUDA graphs of the compiled losses
-        self.critic_loss = compiled(self.critic_loss, args, mode=mode)
-        self.actor_loss = compiled(self.actor_loss, args, mode=mode)
-        self.policy = compiled(self.policy, args)
 
     def reset_critic(self) -> None:
         """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
@@ -462,17 +256,6 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
-
-    PARTS = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt")
-
-    def state_dict(self) -> dict:
-        return dict({k: getattr(self, k).state_dict() for k in self.PARTS}, log_alpha=self.log_alpha.detach().clone())
-
-    def load_state_dict(self, state: dict) -> None:
-        for k in self.PARTS:
-            getattr(self, k).load_state_dict(state[k])
-        with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
 
     def networks(self) -> dict:
         """What model_final.pt keeps of the agent: the networks and the temperature, no optimiser."""
@@ -581,16 +364,9 @@ class ReplayBuffer:
         n = self.size
         following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
         differs = (self.next_obs[:n] != following).any(1)
-        return dict(
-            idx=self.idx,
-            size=n,
-            obs=self.obs[:n].cpu(),
-            act=self.act[:n].cpu(),
-            reward=self.reward[:n].cpu(),
-            not_done=self.not_done[:n].cpu(),
-            next_at=differs.nonzero()[:, 0].cpu(),
-            next_obs=self.next_obs[:n][differs].cpu(),
-        )
+        kept = dict(obs=self.obs[:n], act=self.act[:n], reward=self.reward[:n], not_done=self.not_done[:n])
+        kept.update(next_at=differs.nonzero()[:, 0], next_obs=self.next_obs[:n][differs])
+        return dict({k: v.cpu() for k, v in kept.items()}, idx=self.idx, size=n)
 
     def load_state_dict(self, state: dict) -> None:
         n = self.size = state["size"]
@@ -601,30 +377,32 @@ class ReplayBuffer:
         self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
-    def relabel(self, reward_model: nn.Module, chunk: int = 4096) -> None:
+    def relabel(self, reward_model: nn.Module) -> None:
         """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
-        for s in range(0, self.size, chunk):
-            e = min(s + chunk, self.size)
+        for s in range(0, self.size, RELABEL_CHUNK):
+            e = min(s + RELABEL_CHUNK, self.size)
             self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
 
 
 # ----------------------------------------------------------------------------------------------
 # Unsupervised pre-training: k-NN state-entropy reward
 # ----------------------------------------------------------------------------------------------
-def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768) -> torch.Tensor:
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
     best = None
-    for s in range(0, len(ref), chunk):
-        d = torch.cdist(x, ref[s : s + chunk])
+    for s in range(0, len(ref), KNN_CHUNK):
+        d = torch.cdist(x, ref[s : s + KNN_CHUNK])
         d = d if best is None else torch.cat([best, d], dim=1)
         best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
     return best[:, k]
 
 
-class RunningStd:
+class RunningStd(Stateful):
     """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
     (mean + delta + B/n instead of mean + delta * B/n: BPref utils.py:211-247, TorchRunningMeanStd) and the batch
     variance is unbiased."""
+
+    STATE = ("mean", "var", "count")
 
     def __init__(self, device: torch.device, bpref_quirks: bool):
         self.quirks = bpref_quirks
@@ -643,14 +421,6 @@ class RunningStd:
     @property
     def std(self) -> torch.Tensor:
         return self.var.sqrt()
-
-    def state_dict(self) -> dict:
-        return dict(mean=self.mean, var=self.var, count=self.count)
-
-    def load_state_dict(self, state: dict) -> None:
-        self.mean = state["mean"].to(self.mean.device)
-        self.var = state["var"].to(self.var.device)
-        self.count = state["count"]
 
 
 def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
@@ -687,74 +457,21 @@ ENSEMBLES = {
 }
 
 
-class AffineStack(nn.Sequential):
-    """Linear layers with nothing between them (the listing's deep net as written) make one affine map x A + c,
-    applied as one: A and c are the layers run in fp32 on the in_dim + 1 rows [0; I], then each row costs one
-    matmul instead of one per layer. The same function and gradients up to rounding (tests/test_reward_model.py)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        d = self[0].in_features
-        with torch.autocast(x.device.type, enabled=False):
-            h = super().forward(torch.cat([torch.zeros(1, d, device=x.device), torch.eye(d, device=x.device)]))
-        return F.linear(x, (h[1:] - h[0]).T, h[0])
-
-
-class Dropout(nn.Dropout):
-    """nn.Dropout whose CPU mask takes 16 random bits per element, four from each 64-bit draw of torch's generator
-    (its CPU bernoulli_ makes one draw per element, several times slower: docs/speed.md). An element is kept with
-    probability round(65536 (1 - p)) / 65536 (0.8000031 for p = 0.2) and scaled by 1 / (1 - p). Other devices use
-    nn.Dropout's own kernel."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.training or x.device.type != "cpu" or not 0 < self.p < 1:
-            return super().forward(x)
-        words = torch.randint(-(2**63), 2**63 - 1, (-(-x.numel() // 4),), dtype=torch.int64)  # all 64 bits random
-        keep = words.view(torch.int16)[: x.numel()].view(x.shape) < round(65536 * (1 - self.p)) - 32768
-        return x * keep.to(x.dtype).mul_(1 / (1 - self.p))
-
-
-class PReLU(nn.PReLU):
-    """nn.PReLU with one slope whose CPU backward is leaky_relu's with that slope (torch's own bf16 PReLU backward
-    is over ten times slower than its forward here). The same gradients, bit for bit (tests/test_reward_model.py).
-    Other devices, or one slope per channel, use nn.PReLU's own."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.device.type != "cpu" or self.weight.numel() != 1:
-            return super().forward(x)
-        return ScalarPReLU.apply(x, self.weight)
-
-
-class ScalarPReLU(torch.autograd.Function):
-    """PReLU with one slope: torch's forward; backward leaky_relu's at the slope, and the slope's gradient."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(x, weight)
-        return F.prelu(x, weight.to(x.dtype))  # the slope in x's dtype: what autocast hands nn.PReLU
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple:
-        x, weight = ctx.saved_tensors
-        slope = weight.to(x.dtype)
-        grad_x = torch.ops.aten.leaky_relu_backward(grad, x, slope.item(), False)  # .item(): CPU only, no sync
-        return grad_x, (grad * x.clamp(max=0)).sum().reshape(weight.shape).to(weight.dtype)
-
-
 def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
     layers, d = [], in_dim
     for _ in range(REWARD_DEPTH * (3 if arch.startswith("deep") else 1)):
         if arch == "weight_norm_prelu":
-            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), PReLU()]
+            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), nn.PReLU()]
         elif arch.endswith("_linear"):  # the listing as written: no nonlinearity between the layers
-            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([Dropout(0.2)] if arch == "dropout_linear" else [])
+            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([nn.Dropout(DROPOUT)] if arch == "dropout_linear" else [])
         else:
             layers += [nn.Linear(d, REWARD_HIDDEN), nn.LeakyReLU()]
             if arch == "dropout":
-                layers.append(Dropout(0.2))
+                layers.append(nn.Dropout(DROPOUT))
         d = REWARD_HIDDEN
-    layers.append(nn.Linear(d, 1))
-    if arch == "deep_linear":  # the output layer too: one affine map of (s, a), in fp32 (fp32_head's last two)
-        layers = [AffineStack(*layers)]
+    layers.append(fp32(nn.Linear(d, 1)))  # the output layer and its activation in fp32 under bf16 autocast
+    if arch == "deep_linear":  # ten linear layers and nothing between them: one affine map of (s, a), in fp32
+        layers = [fp32(nn.Sequential(*layers))]
     out = {"tanh": nn.Tanh, "sig": nn.Sigmoid, "relu": nn.ReLU}[activation]()
     return nn.Sequential(*layers, out)
 
@@ -771,12 +488,11 @@ class RewardEnsemble(nn.Module):
         self.dropout_when_predicting = args.ensemble == "diverse-literal"
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
         self.opt = torch.optim.Adam(self.parameters(), lr=args.reward_lr)
-        self.member_rewards = compiled(self.member_rewards, args, dynamic=True)  # batches of any size
 
     def member_rewards(self, x: torch.Tensor) -> torch.Tensor:
         """Per-member reward of each (s, a) row: shape (E, *x.shape[:-1])."""
         with self.autocast:
-            return torch.stack([fp32_head(m, x, head=2).squeeze(-1) for m in self.members])
+            return torch.stack([m(x).squeeze(-1) for m in self.members])
 
     @torch.inference_mode()
     def predict(self, x: torch.Tensor) -> torch.Tensor:
@@ -785,11 +501,11 @@ class RewardEnsemble(nn.Module):
         return self.member_rewards(x).mean(0)
 
     @torch.inference_mode()
-    def segment_returns(self, sa: np.ndarray, chunk_rows: int = 10_000) -> np.ndarray:
-        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n), in chunks of about chunk_rows
-        (s, a) rows (faster on CPU than one pass over all rows: docs/speed.md)."""
+    def segment_returns(self, sa: np.ndarray) -> np.ndarray:
+        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n), in chunks of about
+        SEGMENT_CHUNK_ROWS (s, a) rows (faster on CPU than one pass over all rows: docs/speed.md)."""
         self.train(self.dropout_when_predicting)
-        step = max(1, chunk_rows // max(1, sa.shape[1]))
+        step = max(1, SEGMENT_CHUNK_ROWS // max(1, sa.shape[1]))
         chunks = [torch.as_tensor(sa[i : i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
         return torch.cat([self.member_rewards(x).sum(-1) for x in chunks], 1).cpu().numpy()
 
@@ -802,8 +518,10 @@ def preference_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return -(target * F.log_softmax(logits, dim=-1)).sum(-1).mean()
 
 
-class PreferenceBuffer:
+class PreferenceBuffer(Stateful):
     """Labelled pairs (capacity = the query budget, which bounds the number of labels)."""
+
+    STATE, ROWS = ("size",), ("seg1", "seg2", "label")
 
     def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device):
         self.seg1 = torch.zeros((capacity, segment, in_dim), device=device)
@@ -817,31 +535,22 @@ class PreferenceBuffer:
         self.label[s:e] = torch.as_tensor(labels)
         self.size = e
 
-    def state_dict(self) -> dict:
-        n = self.size
-        return dict(size=n, seg1=self.seg1[:n].cpu(), seg2=self.seg2[:n].cpu(), label=self.label[:n].cpu())
 
-    def load_state_dict(self, state: dict) -> None:
-        self.size = n = state["size"]
-        for k in ("seg1", "seg2", "label"):
-            getattr(self, k)[:n] = state[k].to(getattr(self, k).device)
-
-
-def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batch: int = 128) -> float:
+def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng) -> float:
     """One epoch over every stored pair: per-member permutations, member losses summed, one Adam step per
     minibatch. Returns the mean over members of the training accuracy ('equal' counted as label 0)."""
     model.train()
     n = prefs.size
     perms = [torch.from_numpy(rng.permutation(n)).to(model.device) for _ in model.members]
     correct = torch.zeros(len(model.members), device=model.device)
-    for s in range(0, n, batch):
+    for s in range(0, n, REWARD_MINIBATCH):
         model.opt.zero_grad(set_to_none=True)
         loss = 0.0
         for e, member in enumerate(model.members):
-            idx = perms[e][s : s + batch]
+            idx = perms[e][s : s + REWARD_MINIBATCH]
             x = torch.cat([prefs.seg1[idx], prefs.seg2[idx]])
             with model.autocast:
-                r = fp32_head(member, x, head=2).sum(dim=(1, 2))
+                r = member(x).sum(dim=(1, 2))
             logits = torch.stack(r.chunk(2), dim=-1)
             labels = prefs.label[idx]
             loss = loss + preference_loss(logits, labels)
@@ -852,42 +561,27 @@ def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng, batc
 
 
 def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
-    """Up to reward_update epochs, stopping once the training accuracy exceeds 97%; returns (accuracy, epochs)."""
+    """Up to reward_update epochs, stopping once the training accuracy exceeds REWARD_STOP_ACCURACY; returns
+    (accuracy, epochs)."""
     acc, epochs = float("nan"), 0
     while prefs.size > 0 and epochs < args.reward_update:
         acc, epochs = train_reward_epoch(model, prefs, rng), epochs + 1
-        if acc > 0.97:
+        if acc > REWARD_STOP_ACCURACY:
             break
     return acc, epochs
 
 
-def pearson(a: np.ndarray, b: np.ndarray) -> float:
-    """Pearson's correlation in float64; NaN when either side is constant."""
-    a, b = a - a.mean(), b - b.mean()
-    denom = np.sqrt((a * a).sum() * (b * b).sum())
-    return float((a * b).sum() / denom) if denom > 0 else float("nan")
-
-
-def average_ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 0 .. n-1, tied values sharing their mean rank (what Spearman's rho ranks with)."""
-    ranks = np.empty(len(x))
-    ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
-    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
-    return (np.bincount(inverse, weights=ranks) / counts)[inverse]
-
-
-def reward_correlation(model: RewardEnsemble, pool: "QueryPool", chunk: int = 10_000) -> tuple:
+def reward_correlation(model: RewardEnsemble, pool: "QueryPool") -> tuple:
     """(Pearson, Spearman) of r_hat(s, a) with the true reward over every transition of the pool's complete
     episodes: whether the feedback is working, before the returns move."""
     episodes = pool.episodes()
     x = pool.inputs[episodes].reshape(-1, pool.inputs.shape[-1])
     true = pool.rewards[episodes].reshape(-1).astype(np.float64)
-    pred = np.concatenate(
-        [
-            model.predict(torch.as_tensor(x[s : s + chunk], device=model.device)).cpu().numpy()
-            for s in range(0, len(x), chunk)
-        ]
-    ).astype(np.float64)
+    chunks = (
+        torch.as_tensor(x[s : s + SEGMENT_CHUNK_ROWS], device=model.device)
+        for s in range(0, len(x), SEGMENT_CHUNK_ROWS)
+    )
+    pred = np.concatenate([model.predict(c).cpu().numpy() for c in chunks]).astype(np.float64)
     return pearson(pred, true), pearson(average_ranks(pred), average_ranks(true))
 
 
@@ -987,59 +681,6 @@ def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuff
 # ----------------------------------------------------------------------------------------------
 # Main loop: PEBBLE's timeline
 # ----------------------------------------------------------------------------------------------
-TRAIN_COLUMNS = (
-    "step",
-    "episode",
-    "episode_reward",
-    "true_episode_reward",
-    "total_feedback",
-    "labeled_feedback",
-    "actor_loss",
-    "actor_entropy",
-    "actor_target_entropy",
-    "alpha_loss",
-    "alpha_value",
-    "batch_reward",
-    "critic_loss",
-    "critic_entropy",
-    "critic_entropy_max",
-    "critic_entropy_min",
-    "critic_norm_entropy",
-    "critic_norm_entropy_max",
-    "critic_norm_entropy_min",
-    "duration",
-    "sps",
-)
-EVAL_COLUMNS = (
-    "step",
-    "episode",
-    "episode_reward",
-    "episode_reward_std",
-    "true_episode_reward",
-    "total_feedback",
-    "labeled_feedback",
-    "wall_time",
-)
-SESSION_COLUMNS = (
-    "step",
-    "session",
-    "queries",
-    "labeled",
-    "total_feedback",
-    "labeled_feedback",
-    "reward_accuracy",
-    "reward_epochs",
-    "reward_pearson",
-    "reward_spearman",
-    "thres_skip",
-    "thres_equal",
-    "select_time",
-    "train_time",
-    "relabel_time",
-)
-LOG_TABLES = dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS, sessions=SESSION_COLUMNS)
-
-
 @dataclass
 class Progress:
     """The loop's counters and the episode in progress; saved in every checkpoint."""
@@ -1054,7 +695,6 @@ class Progress:
     recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
     total_feedback: int = 0
     labeled_feedback: int = 0
-    interact_count: int = 0  # environment steps since the last feedback session
     sessions: int = 0
     last_eval: float = float("nan")
     last_eval_step: int = -1
@@ -1067,46 +707,11 @@ class Progress:
         vars(self).update(state)
 
 
-class UpdateMetrics:
-    """The SAC update metrics of the episode in progress, kept as device tensors and read once per episode."""
-
-    def __init__(self, device: torch.device):
-        self.device = device
-        self.values = collections.defaultdict(list)
-
-    def add(self, out: Optional[dict]) -> None:
-        for k, v in (out or {}).items():
-            self.values[k].append(v)
-
-    def means(self) -> dict:
-        """The episode's mean of each metric (one host sync); the next episode starts empty."""
-        row = {k: torch.stack(v).float().mean().item() for k, v in self.values.items()}
-        self.values.clear()
-        return row
-
-    def state_dict(self) -> dict:
-        return {k: torch.stack(v).cpu() for k, v in self.values.items()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.values.clear()
-        self.values.update({k: list(v.to(self.device)) for k, v in state.items()})
-
-
-def feedback_session(
-    progress: Progress,
-    pool: QueryPool,
-    reward_model: RewardEnsemble,
-    prefs: PreferenceBuffer,
-    teacher: Teacher,
-    labeller: Labeller,
-    args: Args,
-    rng,
-) -> dict:
-    """Selects a session's queries (the first session uniformly, BPref), has them labelled (the simulated teacher, a
-    person or a label store: the labeller) and trains the reward ensemble on every label so far. Returns the
+def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, labeller, args: Args, rng) -> dict:
+    """Selects the session's n queries (the first session uniformly, BPref), has them labelled (the simulated teacher,
+    a person or a label store: the labeller) and trains the reward ensemble on every label so far. Returns the
     session's row of sessions.csv; the loop relabels the buffer."""
     first = progress.sessions == 0
-    n = args.reward_batch if first else min(args.reward_batch, args.max_feedback - progress.total_feedback)
     mean_segment_return = np.mean(progress.recent_true_returns) * args.segment / pool.inputs.shape[1]
     teacher.set_thresholds(mean_segment_return, first, args.bpref_quirks)
     t0 = time.time()
@@ -1118,20 +723,10 @@ def feedback_session(
     progress.labeled_feedback += len(labels)
     progress.sessions += 1
     accuracy, epochs = train_reward(reward_model, prefs, args, rng)
-    return dict(
-        step=progress.step,
-        session=progress.sessions,
-        queries=n,
-        labeled=len(labels),
-        total_feedback=progress.total_feedback,
-        labeled_feedback=progress.labeled_feedback,
-        reward_accuracy=accuracy,
-        reward_epochs=epochs,
-        thres_skip=teacher.thres_skip,
-        thres_equal=teacher.thres_equal,
-        select_time=t1 - t0,
-        train_time=time.time() - t1,
-    )
+    row = dict(step=progress.step, session=progress.sessions, queries=n, labeled=len(labels))
+    row.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
+    row.update(reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip)
+    return dict(row, thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=time.time() - t1)
 
 
 def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
@@ -1151,23 +746,26 @@ def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tup
 
 def main(args: Args) -> dict:
     args = resolve(args)
-    env, run_dir, plan = plan_run(args, args.max_feedback)  # every flag is checked before anything runs
-    if plan == "finished":
-        return finished_run(run_dir)
+    run = Run(args, __file__, validate)  # every flag is checked (one-line errors) before anything runs
+    if run.finished:
+        return run.summary
+    env = run.env
     rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    saved = open_run_dir(args, run_dir, plan, configuration(args, env, run_dir, device))  # a checkpoint or None
+    schedule = session_schedule(args)  # (step, queries) of every feedback session
+    run.open(device, schedule)  # config.json; a resumed run's checkpoint is loaded, a new run's directory made
 
-    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    eval_env = DMCEnv(args.env, args.seed + EVAL_SEED_OFFSET)  # a separate env: evaluation never perturbs training
     agent = SAC(env.obs_dim, env.act_dim, args, device)
     buffer = ReplayBuffer(args.replay_buffer_capacity, env.obs_dim, env.act_dim, device)
     entropy_stats = RunningStd(device, args.bpref_quirks)  # normalises the k-NN state-entropy reward
     reward_model = RewardEnsemble(env.obs_dim + env.act_dim, args, device)
-    preload = load_preload(args, env)  # labelled pairs of earlier runs (--preload-labels), or None
+    speed.apply(args, agent, reward_model)  # fast CPU kernels of the reward nets; --compile (common/speed.py)
+    preload = run.preload_labels(env.obs_dim, env.act_dim)  # labelled pairs of earlier runs, or None
     size = args.max_feedback + (0 if preload is None else len(preload[2]))
     prefs = PreferenceBuffer(size, args.segment, env.obs_dim + env.act_dim, device)
     renders = args.teacher == "human" or args.show_queries  # the pool keeps MuJoCo's states for the clips
-    pool = QueryPool(100, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0)
+    pool = QueryPool(QUERY_POOL_EPISODES, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0)
     teacher = Teacher(
         args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal
     )
@@ -1177,25 +775,11 @@ def main(args: Args) -> dict:
     parts = dict(progress=progress, metrics=metrics, agent=agent, buffer=buffer, entropy_stats=entropy_stats)
     parts.update(reward_model=reward_model, reward_opt=reward_model.opt, prefs=prefs, pool=pool, teacher=teacher)
     parts.update(env=env, eval_env=eval_env)
-    if saved is not None:
-        resume_parts(parts, rngs, saved)  # a resumed run continues bit for bit
-    elif preload is not None:
+    if not run.start(parts, rngs) and preload is not None:  # a resumed run continues bit for bit
         prefs.add(*preload)
-    logger, console = open_logs(args, run_dir, progress, saved, LOG_TABLES, args.max_feedback)
-    stop = checkpoint.catch_stop_signals()  # SIGTERM, SIGINT, SIGUSR1: checkpoint at the next step, then exit
-    labeller = Labeller(
-        args.teacher,
-        run_dir,
-        args.env,
-        args.seed,
-        args.show_queries,
-        args.label_host,
-        args.label_port,
-        stop,
-        args.labels or None,
-    )
+    labeller = run.labeller()  # the teacher, a person on the labelling page, or a label store
     episode_start = time.time()
-    unsup_end = args.num_seed_steps + args.num_unsup_steps  # the first feedback session
+    unsup_end, queries_at = pretrain_end(args), dict(schedule)  # {step: queries} of the feedback sessions
 
     while progress.step < args.num_train_steps:
         if progress.done:
@@ -1214,24 +798,23 @@ def main(args: Args) -> dict:
             # unsupervised pre-training: SAC on the k-NN state-entropy reward
             metrics.add(pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"], update_target))
         elif progress.step >= unsup_end:
-            if progress.step == unsup_end or (
-                progress.interact_count == args.num_interact and progress.total_feedback < args.max_feedback
-            ):
+            if progress.step in queries_at:
                 # learn the reward from a feedback session: the first one right after pre-training, then one
                 # every num_interact steps until the budget is spent
+                n = queries_at[progress.step]
                 session = feedback_session(
-                    progress, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]
+                    progress, n, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]
                 )
                 # relabel the replay buffer with the new reward
                 t = time.time()
                 buffer.relabel(reward_model)
                 session["relabel_time"] = time.time() - t
                 session["reward_pearson"], session["reward_spearman"] = reward_correlation(reward_model, pool)
-                log_session(logger, console, session, args.max_feedback)
-                progress.interact_count = 0
+                run.log_session(session)
             if progress.step == unsup_end:
                 # reset Q due to unsupervised exploration, then reset_update updates on the learned reward
                 agent.reset_critic()
+                out = None  # the last update's metrics are the step's (none with --reset-update 0)
                 for i in range(args.reset_update):
                     batch = buffer.sample(args.batch_size, rngs["replay"])
                     out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
@@ -1250,234 +833,21 @@ def main(args: Args) -> dict:
         progress.obs = next_obs
         progress.step += 1
         progress.episode_step += 1
-        progress.interact_count += 1
-        console.tick(progress.step, progress.last_eval, progress.total_feedback)
+        run.tick()
 
         if progress.done:
-            log_episode(logger, progress, metrics, agent, args, time.time() - episode_start)
+            run.log_episode(metrics.means(), agent.target_entropy, time.time() - episode_start)
             progress.recent_true_returns = (progress.recent_true_returns + [progress.true_episode_reward])[-10:]
             if progress.step // args.eval_frequency > (progress.step - progress.episode_step) // args.eval_frequency:
-                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
-        if stop or (progress.step % args.checkpoint_every == 0 and progress.step < args.num_train_steps):
-            save_checkpoint(run_dir, parts, rngs, logger)
-            if stop:
-                preempted(run_dir, logger, console, stop[0], progress.step)
+                run.log_eval(*evaluate(eval_env, agent, args.num_eval_episodes, args.capture_video))
+        run.checkpoint_if_due()  # every checkpoint_every steps; on SIGTERM, SIGINT or SIGUSR1 a checkpoint, then exit
 
-    console.close()
+    run.console.close()
     if progress.last_eval_step != progress.step:
         # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
-        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
-    save_checkpoint(run_dir, parts, rngs, logger)
+        run.log_eval(*evaluate(eval_env, agent, args.num_eval_episodes, args.capture_video))
     labeller.close()
-    return finish(
-        run_dir, args.keep_checkpoints, logger, progress, dict(agent.networks(), reward_model=reward_model.state_dict())
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# Plumbing: run directory, logs, checkpoints (not algorithmic)
-# ----------------------------------------------------------------------------------------------
-def fail(message: str) -> None:
-    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def plan_run(args: Args, max_feedback: int) -> tuple:
-    """(env, run directory, plan) after checking every flag; a bad one ends the run with a one-line error."""
-    try:
-        check_flags(args)
-        env = DMCEnv(args.env, args.seed)
-        validate(args, env.episode_length)
-        run_dir = run_dir_for(args.output_dir, args.env, variant_name(args), max_feedback, args.seed)
-        return env, run_dir, plan_run_dir(run_dir, args.overwrite, args.resume, dataclasses.asdict(args))
-    except ValueError as err:
-        fail(str(err))
-
-
-def variant_name(args: Args) -> str:
-    return VARIANT + (f"_{args.tag}" if args.tag else "")
-
-
-def finished_run(run_dir: Path) -> dict:
-    print(f"{run_dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
-    return json.loads((run_dir / DONE).read_text())
-
-
-def configuration(args: Args, env: DMCEnv, run_dir: Path, device: torch.device) -> dict:
-    """The run's config.json: every flag, where and how it runs, and the feedback schedule it will follow. Warns when
-    fewer sessions than the budget needs fit into the run."""
-    schedule = session_schedule(args)
-    asked = sum(n for _, n in schedule)
-    if asked < args.max_feedback:
-        print(
-            f"warning: only {len(schedule)} feedback sessions fit before --num-train-steps {args.num_train_steps}: "
-            f"{asked} of the {args.max_feedback} queries of --max-feedback will be asked",
-            file=sys.stderr,
-        )
-    return dict(
-        dataclasses.asdict(args),
-        variant=variant_name(args),
-        run_dir=str(run_dir),
-        device=str(device),
-        episode_length=env.episode_length,
-        python=platform.python_version(),
-        torch=torch.__version__,
-        threads=torch.get_num_threads(),
-        sessions=len(schedule),
-        session_steps=[s for s, _ in schedule],
-        session_queries=[n for _, n in schedule],
-    )
-
-
-def open_run_dir(args, run_dir: Path, plan: str, config: dict) -> Optional[dict]:
-    """Prints the configuration, then loads the checkpoint of a resumed run (returned) or creates the run directory
-    of a new one and writes its config.json (None)."""
-    print(json.dumps(config, indent=2))
-    if plan == "resume":
-        try:
-            return checkpoint.load(run_dir)
-        except ValueError as err:
-            fail(str(err))
-    if plan == "restart":
-        print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
-    try:
-        create_run_dir(
-            run_dir, clear=plan == "restart" or args.overwrite, keep=KEPT_ON_RESTART if plan == "restart" else ()
-        )
-    except OSError as err:
-        fail(f"cannot create run directory {run_dir}: {err.strerror}")
-    write_json(run_dir / "config.json", config)
-    return None
-
-
-def load_preload(args: Args, env: DMCEnv):
-    """The labelled pairs of the --preload-labels stores (sa1, sa2, labels), checked against this run's segment
-    length and sizes; None without any."""
-    stores = [LabelStore(Path(path)) for path in args.preload_labels]
-    pairs = [pairs for pairs in (store.pairs() for store in stores) if pairs is not None]
-    if not pairs:
-        return None
-    sa1, sa2, labels = (np.concatenate(parts) for parts in zip(*pairs))
-    shape = (args.segment, env.obs_dim + env.act_dim)
-    if sa1.shape[1:] != shape:
-        fail(f"--preload-labels holds segments of shape {sa1.shape[1:]}; this run's are {shape}")
-    return sa1, sa2, labels
-
-
-def resume_parts(parts: dict, rngs: dict, saved: dict) -> None:
-    try:
-        checkpoint.restore(parts, rngs, saved)
-    except ValueError as err:
-        fail(f"cannot resume: {err}")
-
-
-def open_logs(args, run_dir: Path, progress: Progress, saved: Optional[dict], tables: dict, max_feedback: int) -> tuple:
-    """(logger, console): the CSV and TensorBoard logs (a resume truncates them to the checkpoint's rows) and the
-    progress line."""
-    if saved is not None:
-        print(f"resuming {run_dir} at step {progress.step}", file=sys.stderr)
-    try:
-        logger = RunLogger(
-            run_dir,
-            tables,
-            resume=(saved["log_rows"], progress.step) if saved is not None else None,
-            elapsed=progress.elapsed,
-        )
-    except ValueError as err:
-        fail(str(err))
-    phases = dict(
-        seed=args.num_seed_steps, pretrain=args.num_seed_steps + args.num_unsup_steps, train=args.num_train_steps
-    )
-    return logger, Console(phases, progress.step, args.progress_every, max_feedback)
-
-
-def log_episode(
-    logger: RunLogger, progress: Progress, metrics: UpdateMetrics, agent: SAC, args: Args, duration: float
-) -> None:
-    """The train.csv row of the episode that just ended (none for the episodes of random seed steps)."""
-    row = metrics.means()
-    if progress.step > args.num_seed_steps:
-        row.update(
-            step=progress.step,
-            episode=progress.episode,
-            episode_reward=float(progress.episode_reward),
-            true_episode_reward=progress.true_episode_reward,
-            total_feedback=progress.total_feedback,
-            labeled_feedback=progress.labeled_feedback,
-            actor_target_entropy=agent.target_entropy,
-            duration=duration,
-            sps=progress.episode_step / duration,
-        )
-        logger.log("train", row, progress.step)
-
-
-def evaluate_and_log(
-    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int, video: bool
-) -> None:
-    mean, std, frames = evaluate(env, agent, episodes, video)
-    if frames is not None:
-        (logger.run_dir / "videos").mkdir(exist_ok=True)
-        write_mp4(logger.run_dir / "videos" / f"eval_step{progress.step}.mp4", frames, 30)
-        logger.video("eval/video", frames, progress.step)
-    progress.last_eval, progress.last_eval_step = mean, progress.step
-    logger.log(
-        "eval",
-        dict(
-            step=progress.step,
-            episode=progress.episode,
-            episode_reward=mean,
-            episode_reward_std=std,
-            true_episode_reward=mean,
-            total_feedback=progress.total_feedback,
-            labeled_feedback=progress.labeled_feedback,
-            wall_time=time.time() - logger.start,
-        ),
-        progress.step,
-    )
-    console.line(f"eval at step {progress.step}: return {mean:.1f} +- {std:.1f} over {episodes} episodes")
-
-
-def log_session(logger: RunLogger, console: Console, s: dict, max_feedback: int) -> None:
-    logger.log("sessions", s, s["step"])
-    console.line(
-        f"session {s['session']} at step {s['step']}: {s['queries']} queries, {s['labeled']} labelled, "
-        f"feedback {s['total_feedback']}/{max_feedback}, reward accuracy {s['reward_accuracy']:.3f} after "
-        f"{s['reward_epochs']} epochs, r_hat vs true reward: Pearson {s['reward_pearson']:.3f}, Spearman "
-        f"{s['reward_spearman']:.3f}, {s['select_time'] + s['train_time'] + s['relabel_time']:.1f} s"
-    )
-
-
-def save_checkpoint(run_dir: Path, parts: dict, rngs: dict, logger: RunLogger) -> None:
-    t = time.time()
-    parts["progress"].elapsed = t - logger.start
-    size = checkpoint.save(run_dir, checkpoint.snapshot(parts, rngs, logger.row_counts()))
-    logger.tb.add_scalar("checkpoint/seconds", time.time() - t, parts["progress"].step)
-    logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, parts["progress"].step)
-
-
-def preempted(run_dir: Path, logger: RunLogger, console: Console, signum: int, step: int) -> None:
-    logger.close()
-    console.close()
-    print(
-        f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint written to {run_dir}; run the same "
-        f"command to resume",
-        file=sys.stderr,
-    )
-    raise SystemExit(checkpoint.EXIT_PREEMPTED)
-
-
-def finish(run_dir: Path, keep_checkpoints: bool, logger: RunLogger, progress: Progress, final_model: dict) -> dict:
-    """Writes model_final.pt and DONE (the run's summary), then removes the checkpoints unless kept."""
-    save_torch(run_dir / "model_final.pt", final_model)
-    logger.close()
-    summary = dict(step=progress.step, episode=progress.episode, final_eval_return=progress.last_eval)
-    summary.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
-    summary.update(sessions=progress.sessions, wall_time=time.time() - logger.start)
-    write_json(run_dir / DONE, summary)
-    if not keep_checkpoints:
-        checkpoint.remove(run_dir)  # DONE and model_final.pt hold what a finished run is for
-    print(json.dumps(summary))
-    return summary
+    return run.finish(dict(agent.networks(), reward_model=reward_model.state_dict()))
 
 
 if __name__ == "__main__":

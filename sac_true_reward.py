@@ -12,113 +12,41 @@ reward is the only thing that differs.) Runs are written to runs/{env}/sac_true_
 with the baseline's eval.csv and train.csv columns (feedback counters 0) and no sessions.csv.
 """
 
-import collections
 import dataclasses
-import json
 import math
-import platform
-import signal
-import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Optional, Union
 
-import common  # noqa: F401  (sets MUJOCO_GL and MKL_CBWR before torch / dm_control are imported)
+import common  # noqa: F401  (sets MKL_CBWR before torch is imported)
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from common import checkpoint
-from common.env import DMCEnv
-from common.logger import Console, RunLogger, write_mp4
-from common.rundir import (
-    DONE,
-    KEPT_ON_RESTART,
-    check_flags,
-    create_run_dir,
-    plan_run_dir,
-    run_dir_for,
-    save_torch,
-    write_json,
-)
+from common import speed
+from common.checkpoint import Stateful
+from common.config import RunArgs, check_positive, from_preset, pretrain_end, resolve
+from common.env import EVAL_SEED_OFFSET, DMCEnv
+from common.harness import Run
+from common.logger import UpdateMetrics
+from common.rundir import save_torch
 from common.seeding import seed_everything
+from common.speed import fp32, to_device
 
-
-# The SAC part of the dissertation's section 4.1 commands (BPref's scripts); other envs use BPref's yaml defaults.
-PRESETS = {
-    "walker_walk": dict(actor_lr=5e-4, critic_lr=5e-4, num_train_steps=500_000, num_unsup_steps=9000),
-    "quadruped_walk": dict(actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=9000),
-}
-YAML_DEFAULTS = dict(
-    actor_lr=1e-4, critic_lr=1e-4, num_train_steps=1_000_000, num_unsup_steps=5000, hidden_dim=1024, batch_size=1024
-)
-# --preset small: PEBBLE at a scale one CPU core runs in minutes (docs/learning.md). It sets only what differs from
-# the paper scale; the seed steps (1000), the evaluation (every 10k steps, 10 episodes) and the env's learning rates
-# stay as they are, the replay capacity follows num_train_steps (60k), and any flag given on the command line wins.
-SMALL = dict(hidden_dim=256, batch_size=256, num_train_steps=60_000, num_unsup_steps=9000)
-
-
-def from_preset(name: str, other: str = ""):
-    """tyro annotation of a flag whose default comes from the presets: --help shows each env's value, the other
-    tasks' default (`other` where that is derived from other flags) and --preset small's value."""
-    default = other or str(YAML_DEFAULTS[name])
-    values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
-    hint = ", ".join(values + [f"other tasks {default}"]) if values else default
-    if name in SMALL:
-        hint += f"; --preset small: {SMALL[name]}"
-    return tyro.conf.arg(
-        metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
-        help_behavior_hint=f"(default: {hint})",
-    )
+RELABEL_CHUNK, KNN_CHUNK = 4096, 32768  # rows per pass (pebble_uniform.py; RELABEL_CHUNK unused without feedback)
 
 
 @dataclass
-class Args:
-    env: str = "walker_walk"
-    """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
-    seed: int = 1
-    """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
-    preset: Literal["paper", "small"] = "paper"
-    """scale: paper (the dissertation's section 4.1 commands for walker_walk and quadruped_walk,
-    BPref's defaults elsewhere) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions
-    of 20: minutes on one CPU core)"""
-    output_dir: str = "runs"
-    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
-    tag: str = ""
-    """optional suffix of the variant directory, to keep runs with other flags apart"""
-    overwrite: bool = False
-    """replace an existing run directory"""
-    resume: Literal["auto", "never"] = "auto"
-    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
-    checkpoint_every: int = 20000
-    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
-    keep_checkpoints: bool = False
-    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (otherwise they go once DONE is written)"""
-    progress_every: float = 300.0
-    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
-    cuda: bool = True
-    """use the GPU when one is available"""
-    torch_deterministic: bool = True
-    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
-    num_threads: int = 0
-    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """matmul precision of the SAC networks (bf16: autocast, fp32 master weights)"""
+class Args(RunArgs):
+    """The SAC flags of pebble_uniform.py (no reward model, no feedback); the run's own are RunArgs'
+    (common/config.py)."""
+
     snapshot_every: int = 0
     """also save the actor as snapshots/actor_{step}.pt every this many steps and at the end of
     pre-training (0: never), e.g. for a pool of episodes of mixed quality
     (benchmarks/feedback_efficiency.py)"""
-    capture_video: bool = False
-    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF to TensorBoard)"""
-    compile: bool = False
-    """torch.compile the SAC update, the actor's acting path (the same numbers
-    as eager within float rounding; docs/speed.md measures what it gains)"""
-    cudagraphs: bool = False
-    """with --compile on CUDA: also capture the compiled SAC update in CUDA graphs (reduce-overhead)"""
-    # Algorithm specific arguments
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
     num_unsup_steps: Annotated[Optional[int], from_preset("num_unsup_steps")] = None
@@ -159,48 +87,19 @@ class Args:
     """BPref's running-std quirk of the pre-training normaliser (docs/algorithm.md); --no-bpref-quirks: corrected"""
 
 
-VARIANT = Path(__file__).stem
-
-
-def resolve(args: Args) -> Args:
-    """Fills every flag the user did not give: --preset small, then the env's preset, then BPref's defaults, then
-    derived values."""
-    for values in (SMALL if args.preset == "small" else {}, PRESETS.get(args.env, {}), YAML_DEFAULTS):
-        args = dataclasses.replace(args, **{k: v for k, v in values.items() if getattr(args, k) is None})
-    if args.replay_buffer_capacity is None:
-        args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
-    return args
-
-
 def validate(args: Args, episode_length: int) -> None:
-    """Raises ValueError with a one-line message for any argument that cannot give a sensible run."""
-    for name in (
-        "num_train_steps",
-        "batch_size",
-        "hidden_dim",
-        "hidden_depth",
-        "top_k",
-        "eval_frequency",
-        "num_eval_episodes",
-        "replay_buffer_capacity",
-        "critic_target_update_frequency",
-        "checkpoint_every",
-    ):
-        if getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
-        raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
-    for name in ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads", "snapshot_every"):
-        if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    for name in ("actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    """Raises ValueError with a one-line message for a SAC flag that cannot give a sensible run (the run's own flags
+    are checked by common.config.validate_run)."""
+    positive = ("num_train_steps", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency")
+    positive += ("num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency")
+    positive += ("actor_lr", "critic_lr", "alpha_lr", "init_temperature")
+    nonnegative = ("num_seed_steps", "num_unsup_steps", "reset_update", "snapshot_every")
+    check_positive(args, positive, nonnegative)
     if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
         raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
-    if args.num_seed_steps + args.num_unsup_steps >= args.num_train_steps:
+    if pretrain_end(args) >= args.num_train_steps:
         raise ValueError(
-            f"num_seed_steps + num_unsup_steps = {args.num_seed_steps + args.num_unsup_steps} must be "
+            f"num_seed_steps + num_unsup_steps = {pretrain_end(args)} must be "
             f"below --num-train-steps {args.num_train_steps}"
         )
     if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
@@ -219,11 +118,12 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
+    """ReLU MLP; its output layer stays fp32 under bf16 autocast (common.speed.fp32)."""
     layers, d = [], in_dim
     for _ in range(depth):
         layers += [nn.Linear(d, hidden), nn.ReLU()]
         d = hidden
-    layers.append(nn.Linear(d, out_dim))
+    layers.append(fp32(nn.Linear(d, out_dim)))
     return nn.Sequential(*layers)
 
 
@@ -231,14 +131,6 @@ def orthogonal_init(m: nn.Module) -> None:
     if isinstance(m, nn.Linear):
         nn.init.orthogonal_(m.weight)
         nn.init.zeros_(m.bias)
-
-
-def fp32_head(net: nn.Sequential, x: torch.Tensor, head: int = 1) -> torch.Tensor:
-    """net(x) with its last `head` modules in fp32, outside any autocast: the hidden layers may run in bf16, but
-    a bf16 output holds 8 bits of mantissa (near Q = 100 it moves in steps of 0.5, as large as a step's reward)."""
-    h = net[:-head](x)
-    with torch.autocast(h.device.type, enabled=False):
-        return net[-head:](h.float())
 
 
 class Actor(nn.Module):
@@ -250,7 +142,7 @@ class Actor(nn.Module):
         self.apply(orthogonal_init)
 
     def forward(self, obs):
-        mu, raw = fp32_head(self.net, obs).chunk(2, dim=-1)
+        mu, raw = self.net(obs).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
         return mu, log_std
 
@@ -273,34 +165,19 @@ class DoubleQ(nn.Module):
 
     def forward(self, obs, act):
         x = torch.cat([obs, act], dim=-1)
-        return fp32_head(self.q1, x), fp32_head(self.q2, x)
+        return self.q1(x), self.q2(x)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
-def compiled(fn, args: Args, **options):
-    """fn through torch.compile with --compile, else fn itself. Random draws stay eager's (fallback_random): a
-    compiled run samples what an eager run samples and differs from it by float rounding only."""
-    if not args.compile:
-        return fn
-    torch._inductor.config.fallback_random = True
-    return torch.compile(fn, **options)
-
-
-def to_device(x: np.ndarray, device: torch.device) -> torch.Tensor:
-    """A host array on the training device. On CUDA through pinned memory without blocking: the copy is queued
-    behind the work already on the stream and the host goes on, so an env step costs no round trip but the
-    action's (PyTorch's pinned-memory cache keeps the block until its copy is done)."""
-    x = torch.from_numpy(np.asarray(x))
-    return x.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else x
-
-
 # ----------------------------------------------------------------------------------------------
 # SAC
 # ----------------------------------------------------------------------------------------------
-class SAC:
+class SAC(Stateful):
+    STATE = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt", "log_alpha")
+
     def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
         self.args = args
         self.device = device
@@ -312,11 +189,6 @@ class SAC:
         self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
         self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
-        # --compile: the losses' forward and backward (the fused optimiser steps stay as they are) and the policy
-        mode = "reduce-overhead" if args.cudagraphs else None  # CUDA graphs of the compiled losses
-        self.critic_loss = compiled(self.critic_loss, args, mode=mode)
-        self.actor_loss = compiled(self.actor_loss, args, mode=mode)
-        self.policy = compiled(self.policy, args)
 
     def reset_critic(self) -> None:
         """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
@@ -325,17 +197,6 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
-
-    PARTS = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt")
-
-    def state_dict(self) -> dict:
-        return dict({k: getattr(self, k).state_dict() for k in self.PARTS}, log_alpha=self.log_alpha.detach().clone())
-
-    def load_state_dict(self, state: dict) -> None:
-        for k in self.PARTS:
-            getattr(self, k).load_state_dict(state[k])
-        with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
 
     def networks(self) -> dict:
         """What model_final.pt keeps of the agent: the networks and the temperature, no optimiser."""
@@ -444,16 +305,9 @@ class ReplayBuffer:
         n = self.size
         following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
         differs = (self.next_obs[:n] != following).any(1)
-        return dict(
-            idx=self.idx,
-            size=n,
-            obs=self.obs[:n].cpu(),
-            act=self.act[:n].cpu(),
-            reward=self.reward[:n].cpu(),
-            not_done=self.not_done[:n].cpu(),
-            next_at=differs.nonzero()[:, 0].cpu(),
-            next_obs=self.next_obs[:n][differs].cpu(),
-        )
+        kept = dict(obs=self.obs[:n], act=self.act[:n], reward=self.reward[:n], not_done=self.not_done[:n])
+        kept.update(next_at=differs.nonzero()[:, 0], next_obs=self.next_obs[:n][differs])
+        return dict({k: v.cpu() for k, v in kept.items()}, idx=self.idx, size=n)
 
     def load_state_dict(self, state: dict) -> None:
         n = self.size = state["size"]
@@ -464,30 +318,32 @@ class ReplayBuffer:
         self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
-    def relabel(self, reward_model: nn.Module, chunk: int = 4096) -> None:
+    def relabel(self, reward_model: nn.Module) -> None:
         """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
-        for s in range(0, self.size, chunk):
-            e = min(s + chunk, self.size)
+        for s in range(0, self.size, RELABEL_CHUNK):
+            e = min(s + RELABEL_CHUNK, self.size)
             self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
 
 
 # ----------------------------------------------------------------------------------------------
 # Unsupervised pre-training: k-NN state-entropy reward
 # ----------------------------------------------------------------------------------------------
-def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = 32768) -> torch.Tensor:
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
     best = None
-    for s in range(0, len(ref), chunk):
-        d = torch.cdist(x, ref[s : s + chunk])
+    for s in range(0, len(ref), KNN_CHUNK):
+        d = torch.cdist(x, ref[s : s + KNN_CHUNK])
         d = d if best is None else torch.cat([best, d], dim=1)
         best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
     return best[:, k]
 
 
-class RunningStd:
+class RunningStd(Stateful):
     """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
     (mean + delta + B/n instead of mean + delta * B/n: BPref utils.py:211-247, TorchRunningMeanStd) and the batch
     variance is unbiased."""
+
+    STATE = ("mean", "var", "count")
 
     def __init__(self, device: torch.device, bpref_quirks: bool):
         self.quirks = bpref_quirks
@@ -506,14 +362,6 @@ class RunningStd:
     @property
     def std(self) -> torch.Tensor:
         return self.var.sqrt()
-
-    def state_dict(self) -> dict:
-        return dict(mean=self.mean, var=self.var, count=self.count)
-
-    def load_state_dict(self, state: dict) -> None:
-        self.mean = state["mean"].to(self.mean.device)
-        self.var = state["var"].to(self.var.device)
-        self.count = state["count"]
 
 
 def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
@@ -537,44 +385,8 @@ def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: A
 
 
 # ----------------------------------------------------------------------------------------------
-# Main loop: PEBBLE's timeline
+# Main loop: PEBBLE's timeline without feedback
 # ----------------------------------------------------------------------------------------------
-TRAIN_COLUMNS = (
-    "step",
-    "episode",
-    "episode_reward",
-    "true_episode_reward",
-    "total_feedback",
-    "labeled_feedback",
-    "actor_loss",
-    "actor_entropy",
-    "actor_target_entropy",
-    "alpha_loss",
-    "alpha_value",
-    "batch_reward",
-    "critic_loss",
-    "critic_entropy",
-    "critic_entropy_max",
-    "critic_entropy_min",
-    "critic_norm_entropy",
-    "critic_norm_entropy_max",
-    "critic_norm_entropy_min",
-    "duration",
-    "sps",
-)
-EVAL_COLUMNS = (
-    "step",
-    "episode",
-    "episode_reward",
-    "episode_reward_std",
-    "true_episode_reward",
-    "total_feedback",
-    "labeled_feedback",
-    "wall_time",
-)
-LOG_TABLES = dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS)
-
-
 @dataclass
 class Progress:
     """The loop's counters and the episode in progress; saved in every checkpoint."""
@@ -589,7 +401,6 @@ class Progress:
     recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
     total_feedback: int = 0
     labeled_feedback: int = 0
-    interact_count: int = 0  # environment steps since the last feedback session
     sessions: int = 0
     last_eval: float = float("nan")
     last_eval_step: int = -1
@@ -600,31 +411,6 @@ class Progress:
 
     def load_state_dict(self, state: dict) -> None:
         vars(self).update(state)
-
-
-class UpdateMetrics:
-    """The SAC update metrics of the episode in progress, kept as device tensors and read once per episode."""
-
-    def __init__(self, device: torch.device):
-        self.device = device
-        self.values = collections.defaultdict(list)
-
-    def add(self, out: Optional[dict]) -> None:
-        for k, v in (out or {}).items():
-            self.values[k].append(v)
-
-    def means(self) -> dict:
-        """The episode's mean of each metric (one host sync); the next episode starts empty."""
-        row = {k: torch.stack(v).float().mean().item() for k, v in self.values.items()}
-        self.values.clear()
-        return row
-
-    def state_dict(self) -> dict:
-        return {k: torch.stack(v).cpu() for k, v in self.values.items()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.values.clear()
-        self.values.update({k: list(v.to(self.device)) for k, v in state.items()})
 
 
 def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
@@ -644,34 +430,26 @@ def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tup
 
 def main(args: Args) -> dict:
     args = resolve(args)
-    env, run_dir, plan = plan_run(args, 0)  # every flag is checked before anything runs
-    if plan == "finished":
-        return finished_run(run_dir)
+    run = Run(args, __file__, validate)  # every flag is checked (one-line errors) before anything runs
+    if run.finished:
+        return run.summary
+    env = run.env
     rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    saved = open_run_dir(args, run_dir, plan, configuration(args, env, run_dir, device))  # a checkpoint or None
+    run.open(device)  # config.json; a resumed run's checkpoint is loaded, a new run's directory made
 
-    eval_env = DMCEnv(args.env, args.seed + 1_000_000)  # a separate env: evaluation never perturbs training
+    eval_env = DMCEnv(args.env, args.seed + EVAL_SEED_OFFSET)  # a separate env: evaluation never perturbs training
     agent = SAC(env.obs_dim, env.act_dim, args, device)
     buffer = ReplayBuffer(args.replay_buffer_capacity, env.obs_dim, env.act_dim, device)
     entropy_stats = RunningStd(device, args.bpref_quirks)  # normalises the k-NN state-entropy reward
+    speed.apply(args, agent)  # --compile (common/speed.py)
     progress = Progress()  # the loop's counters and the episode in progress
     metrics = UpdateMetrics(device)  # SAC's losses and entropies of the episode in progress
-    parts = dict(
-        progress=progress,
-        metrics=metrics,
-        agent=agent,
-        buffer=buffer,
-        entropy_stats=entropy_stats,
-        env=env,
-        eval_env=eval_env,
-    )
-    if saved is not None:
-        resume_parts(parts, rngs, saved)  # a resumed run continues bit for bit
-    logger, console = open_logs(args, run_dir, progress, saved, LOG_TABLES, 0)
-    stop = checkpoint.catch_stop_signals()  # SIGTERM, SIGINT, SIGUSR1: checkpoint at the next step, then exit
+    parts = dict(progress=progress, metrics=metrics, agent=agent, buffer=buffer, entropy_stats=entropy_stats)
+    parts.update(env=env, eval_env=eval_env)
+    run.start(parts, rngs)  # a resumed run continues bit for bit
     episode_start = time.time()
-    reset_step = args.num_seed_steps + args.num_unsup_steps  # where PEBBLE's first feedback session would be
+    reset_step = pretrain_end(args)  # where PEBBLE's first feedback session would be
 
     while progress.step < args.num_train_steps:
         if progress.done:
@@ -692,6 +470,7 @@ def main(args: Args) -> dict:
         elif progress.step == reset_step:
             # reset Q due to unsupervised exploration, then reset_update updates on the true reward
             agent.reset_critic()
+            out = None  # the last update's metrics are the step's (none with --reset-update 0)
             for i in range(args.reset_update):
                 batch = buffer.sample(args.batch_size, rngs["replay"])
                 out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
@@ -707,196 +486,22 @@ def main(args: Args) -> dict:
         progress.obs = next_obs
         progress.step += 1
         progress.episode_step += 1
-        console.tick(progress.step, progress.last_eval, progress.total_feedback)
+        run.tick()
 
         if progress.done:
-            log_episode(logger, progress, metrics, agent, args, time.time() - episode_start)
+            run.log_episode(metrics.means(), agent.target_entropy, time.time() - episode_start)
             if progress.step // args.eval_frequency > (progress.step - progress.episode_step) // args.eval_frequency:
-                evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
+                run.log_eval(*evaluate(eval_env, agent, args.num_eval_episodes, args.capture_video))
         if args.snapshot_every and (progress.step % args.snapshot_every == 0 or progress.step == reset_step):
-            (run_dir / "snapshots").mkdir(exist_ok=True)
-            save_torch(run_dir / "snapshots" / f"actor_{progress.step}.pt", agent.actor.state_dict())
-        if stop or (progress.step % args.checkpoint_every == 0 and progress.step < args.num_train_steps):
-            save_checkpoint(run_dir, parts, rngs, logger)
-            if stop:
-                preempted(run_dir, logger, console, stop[0], progress.step)
+            (run.dir / "snapshots").mkdir(exist_ok=True)
+            save_torch(run.dir / "snapshots" / f"actor_{progress.step}.pt", agent.actor.state_dict())
+        run.checkpoint_if_due()  # every checkpoint_every steps; on SIGTERM, SIGINT or SIGUSR1 a checkpoint, then exit
 
-    console.close()
+    run.console.close()
     if progress.last_eval_step != progress.step:
         # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
-        evaluate_and_log(logger, console, progress, eval_env, agent, args.num_eval_episodes, args.capture_video)
-    save_checkpoint(run_dir, parts, rngs, logger)
-    return finish(run_dir, args.keep_checkpoints, logger, progress, agent.networks())
-
-
-# ----------------------------------------------------------------------------------------------
-# Plumbing: run directory, logs, checkpoints (not algorithmic)
-# ----------------------------------------------------------------------------------------------
-def fail(message: str) -> None:
-    print(f"{VARIANT}.py: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def plan_run(args: Args, max_feedback: int) -> tuple:
-    """(env, run directory, plan) after checking every flag; a bad one ends the run with a one-line error."""
-    try:
-        check_flags(args)
-        env = DMCEnv(args.env, args.seed)
-        validate(args, env.episode_length)
-        run_dir = run_dir_for(args.output_dir, args.env, variant_name(args), max_feedback, args.seed)
-        return env, run_dir, plan_run_dir(run_dir, args.overwrite, args.resume, dataclasses.asdict(args))
-    except ValueError as err:
-        fail(str(err))
-
-
-def variant_name(args: Args) -> str:
-    return VARIANT + (f"_{args.tag}" if args.tag else "")
-
-
-def finished_run(run_dir: Path) -> dict:
-    print(f"{run_dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
-    return json.loads((run_dir / DONE).read_text())
-
-
-def configuration(args: Args, env: DMCEnv, run_dir: Path, device: torch.device) -> dict:
-    """The run's config.json: every flag, and where and how it runs."""
-    return dict(
-        dataclasses.asdict(args),
-        variant=variant_name(args),
-        run_dir=str(run_dir),
-        device=str(device),
-        episode_length=env.episode_length,
-        python=platform.python_version(),
-        torch=torch.__version__,
-        threads=torch.get_num_threads(),
-    )
-
-
-def open_run_dir(args, run_dir: Path, plan: str, config: dict) -> Optional[dict]:
-    """Prints the configuration, then loads the checkpoint of a resumed run (returned) or creates the run directory
-    of a new one and writes its config.json (None)."""
-    print(json.dumps(config, indent=2))
-    if plan == "resume":
-        try:
-            return checkpoint.load(run_dir)
-        except ValueError as err:
-            fail(str(err))
-    if plan == "restart":
-        print(f"{run_dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
-    try:
-        create_run_dir(
-            run_dir, clear=plan == "restart" or args.overwrite, keep=KEPT_ON_RESTART if plan == "restart" else ()
-        )
-    except OSError as err:
-        fail(f"cannot create run directory {run_dir}: {err.strerror}")
-    write_json(run_dir / "config.json", config)
-    return None
-
-
-def resume_parts(parts: dict, rngs: dict, saved: dict) -> None:
-    try:
-        checkpoint.restore(parts, rngs, saved)
-    except ValueError as err:
-        fail(f"cannot resume: {err}")
-
-
-def open_logs(args, run_dir: Path, progress: Progress, saved: Optional[dict], tables: dict, max_feedback: int) -> tuple:
-    """(logger, console): the CSV and TensorBoard logs (a resume truncates them to the checkpoint's rows) and the
-    progress line."""
-    if saved is not None:
-        print(f"resuming {run_dir} at step {progress.step}", file=sys.stderr)
-    try:
-        logger = RunLogger(
-            run_dir,
-            tables,
-            resume=(saved["log_rows"], progress.step) if saved is not None else None,
-            elapsed=progress.elapsed,
-        )
-    except ValueError as err:
-        fail(str(err))
-    phases = dict(
-        seed=args.num_seed_steps, pretrain=args.num_seed_steps + args.num_unsup_steps, train=args.num_train_steps
-    )
-    return logger, Console(phases, progress.step, args.progress_every, max_feedback)
-
-
-def log_episode(
-    logger: RunLogger, progress: Progress, metrics: UpdateMetrics, agent: SAC, args: Args, duration: float
-) -> None:
-    """The train.csv row of the episode that just ended (none for the episodes of random seed steps)."""
-    row = metrics.means()
-    if progress.step > args.num_seed_steps:
-        row.update(
-            step=progress.step,
-            episode=progress.episode,
-            episode_reward=float(progress.episode_reward),
-            true_episode_reward=progress.true_episode_reward,
-            total_feedback=progress.total_feedback,
-            labeled_feedback=progress.labeled_feedback,
-            actor_target_entropy=agent.target_entropy,
-            duration=duration,
-            sps=progress.episode_step / duration,
-        )
-        logger.log("train", row, progress.step)
-
-
-def evaluate_and_log(
-    logger: RunLogger, console: Console, progress: Progress, env: DMCEnv, agent: SAC, episodes: int, video: bool
-) -> None:
-    mean, std, frames = evaluate(env, agent, episodes, video)
-    if frames is not None:
-        (logger.run_dir / "videos").mkdir(exist_ok=True)
-        write_mp4(logger.run_dir / "videos" / f"eval_step{progress.step}.mp4", frames, 30)
-        logger.video("eval/video", frames, progress.step)
-    progress.last_eval, progress.last_eval_step = mean, progress.step
-    logger.log(
-        "eval",
-        dict(
-            step=progress.step,
-            episode=progress.episode,
-            episode_reward=mean,
-            episode_reward_std=std,
-            true_episode_reward=mean,
-            total_feedback=progress.total_feedback,
-            labeled_feedback=progress.labeled_feedback,
-            wall_time=time.time() - logger.start,
-        ),
-        progress.step,
-    )
-    console.line(f"eval at step {progress.step}: return {mean:.1f} +- {std:.1f} over {episodes} episodes")
-
-
-def save_checkpoint(run_dir: Path, parts: dict, rngs: dict, logger: RunLogger) -> None:
-    t = time.time()
-    parts["progress"].elapsed = t - logger.start
-    size = checkpoint.save(run_dir, checkpoint.snapshot(parts, rngs, logger.row_counts()))
-    logger.tb.add_scalar("checkpoint/seconds", time.time() - t, parts["progress"].step)
-    logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, parts["progress"].step)
-
-
-def preempted(run_dir: Path, logger: RunLogger, console: Console, signum: int, step: int) -> None:
-    logger.close()
-    console.close()
-    print(
-        f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint written to {run_dir}; run the same "
-        f"command to resume",
-        file=sys.stderr,
-    )
-    raise SystemExit(checkpoint.EXIT_PREEMPTED)
-
-
-def finish(run_dir: Path, keep_checkpoints: bool, logger: RunLogger, progress: Progress, final_model: dict) -> dict:
-    """Writes model_final.pt and DONE (the run's summary), then removes the checkpoints unless kept."""
-    save_torch(run_dir / "model_final.pt", final_model)
-    logger.close()
-    summary = dict(step=progress.step, episode=progress.episode, final_eval_return=progress.last_eval)
-    summary.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
-    summary.update(sessions=progress.sessions, wall_time=time.time() - logger.start)
-    write_json(run_dir / DONE, summary)
-    if not keep_checkpoints:
-        checkpoint.remove(run_dir)  # DONE and model_final.pt hold what a finished run is for
-    print(json.dumps(summary))
-    return summary
+        run.log_eval(*evaluate(eval_env, agent, args.num_eval_episodes, args.capture_video))
+    return run.finish(agent.networks())
 
 
 if __name__ == "__main__":

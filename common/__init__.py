@@ -3,8 +3,8 @@
 Algorithm code (SAC, pre-training, reward model, query selection, the loop) lives in the scripts.
 Importing this package sets environment variables that must be set before torch and
 dm_control are imported (a user's own values win):
-  MUJOCO_GL=disable      no rendering (import of dm_control.suite otherwise looks for a display); egl for a run
-                         that renders (--teacher human, --show-queries, --capture-video)
+  MUJOCO_GL=disable      no rendering (import of dm_control.suite otherwise looks for a display); a run that
+                         renders (--teacher human, --show-queries, --capture-video) sets egl (use_renderer)
   CUBLAS_WORKSPACE_CONFIG  deterministic cuBLAS kernels on a GPU
   MKL_CBWR=AVX512        bitwise-reproducible multi-threaded fp32 MKL kernels on AVX-512 CPUs (same speed)
 and, on glibc, tells malloc to keep freed memory for reuse: a reward-model batch allocates tensors of megabytes,
@@ -14,7 +14,6 @@ CLEANPEBBLE_MALLOC=default leaves glibc's own settings.
 
 import ctypes
 import os
-import sys
 
 
 def _cpu_has(flag: str) -> bool:
@@ -25,11 +24,16 @@ def _cpu_has(flag: str) -> bool:
         return False
 
 
-RENDERS = ("--teacher=human", "--show-queries", "--capture-video")  # flags of a run that renders frames
-_argv = " ".join(sys.argv[1:]).replace("--teacher human", "--teacher=human")
-if any(flag in _argv.split() for flag in RENDERS) and os.environ.get("MUJOCO_GL", "disable") == "disable":
-    os.environ["MUJOCO_GL"] = "egl"  # a run that renders (a parent's 'disable', e.g. pytest's, gives way)
 os.environ.setdefault("MUJOCO_GL", "disable")
+
+
+def use_renderer(renders: bool) -> None:
+    """Call before the first environment of a run that renders frames (the harness does): MUJOCO_GL=egl, where it is
+    'disable' (this package's default, or a parent's such as pytest's)."""
+    if renders and os.environ["MUJOCO_GL"] == "disable":
+        os.environ["MUJOCO_GL"] = "egl"
+
+
 if _cpu_has("avx512f"):
     os.environ.setdefault("MKL_CBWR", "AVX512")
 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # needed by deterministic cuBLAS kernels

@@ -56,6 +56,36 @@ def restore(parts: dict, generators: dict, state: dict) -> None:
     set_rng_state(state["rng"], generators)
 
 
+class Stateful:
+    """state_dict / load_state_dict from declared names, for a run's stateful parts. STATE: attributes saved as they
+    are (numbers, arrays, tensors, and parts with a state_dict of their own, saved as theirs); a tensor is restored on
+    the device of the one it replaces, in place where it requires grad. ROWS: fixed-capacity tensors of which only the
+    first `self.size` rows are in use, so only those are saved (size itself belongs in STATE)."""
+
+    STATE: tuple = ()
+    ROWS: tuple = ()
+
+    def state_dict(self) -> dict:
+        state = {k: getattr(self, k) for k in self.STATE}
+        state = {k: v.state_dict() if hasattr(v, "state_dict") else v for k, v in state.items()}
+        state = {k: v.detach().clone() if torch.is_tensor(v) and v.requires_grad else v for k, v in state.items()}
+        return dict(state, **{k: getattr(self, k)[: self.size].cpu() for k in self.ROWS})
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in self.STATE:
+            current = getattr(self, k)
+            if hasattr(current, "load_state_dict"):
+                current.load_state_dict(state[k])
+            elif torch.is_tensor(current) and current.requires_grad:
+                with torch.no_grad():
+                    current.copy_(state[k])
+            else:
+                setattr(self, k, state[k].to(current.device) if torch.is_tensor(current) else state[k])
+        for k in self.ROWS:
+            rows = getattr(self, k)
+            rows[: len(state[k])] = state[k].to(rows.device)
+
+
 def catch_stop_signals() -> list:
     """SIGTERM, SIGINT and SIGUSR1 (Slurm's warning before the time limit) append their number to the returned list,
     which the loop checks at every step boundary; a second signal stops at once (KeyboardInterrupt)."""

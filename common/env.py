@@ -2,6 +2,8 @@
 
 import numpy as np
 
+EVAL_SEED_OFFSET = 1_000_000  # the evaluation env's seed is the run's seed + this: its own episodes, never training's
+
 
 def suite_tasks() -> dict:
     """All dm_control suite tasks as {'domain_task': (domain, task)}."""
@@ -100,7 +102,7 @@ def random_policy_returns(name: str, seeds, episodes: int) -> list:
     the floor a learning curve is read against (benchmarks/learning.py, tests/test_learning.py)."""
     returns = []
     for seed in seeds:
-        env, rng = DMCEnv(name, seed + 1_000_000), np.random.default_rng(seed)
+        env, rng = DMCEnv(name, seed + EVAL_SEED_OFFSET), np.random.default_rng(seed)
         for _ in range(episodes):
             env.reset()
             done, total = False, 0.0

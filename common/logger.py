@@ -111,6 +111,36 @@ class RunLogger:
         self.tb.close()
 
 
+class UpdateMetrics:
+    """The SAC update metrics of the episode in progress, kept as device tensors and read once per episode."""
+
+    def __init__(self, device):
+        self.device = device
+        self.values = collections.defaultdict(list)
+
+    def add(self, out) -> None:
+        """One update's dict of 0-d tensors (None: nothing)."""
+        for k, v in (out or {}).items():
+            self.values[k].append(v)
+
+    def means(self) -> dict:
+        """The episode's mean of each metric (one host sync); the next episode starts empty."""
+        import torch
+
+        row = {k: torch.stack(v).float().mean().item() for k, v in self.values.items()}
+        self.values.clear()
+        return row
+
+    def state_dict(self) -> dict:
+        import torch
+
+        return {k: torch.stack(v).cpu() for k, v in self.values.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.values.clear()
+        self.values.update({k: list(v.to(self.device)) for k, v in state.items()})
+
+
 def write_mp4(path: Path, frames, fps: int) -> None:
     """frames (T, H, W, 3) uint8 as an H.264 mp4 that browsers play (yuv420p, moov atom first), written whole or
     not at all (a temporary file renamed)."""

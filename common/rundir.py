@@ -9,6 +9,7 @@ import shutil
 from pathlib import Path
 
 from common import checkpoint
+from common.env import EVAL_SEED_OFFSET
 
 DONE = "DONE"  # marker file a finished run writes last (JSON with its final metrics)
 
@@ -44,7 +45,7 @@ IGNORED_FLAGS = (
     "label_port",
     "capture_video",
 )
-MAX_SEED = 2**32 - 1 - 1_000_000  # dm_control seeds are 32-bit; the evaluation env uses seed + 1,000,000
+MAX_SEED = 2**32 - 1 - EVAL_SEED_OFFSET  # dm_control seeds are 32-bit; the evaluation env uses seed + the offset
 TAG = re.compile(r"[A-Za-z0-9._-]*")
 
 

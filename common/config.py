@@ -1,0 +1,206 @@
+"""The flags every script shares, as base dataclasses that tyro flattens into each script's Args, and the presets that
+fill the flags a user did not give (README, 'Presets'; docs/flags.md lists every flag)."""
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Tuple
+
+import tyro
+
+# Values the dissertation's section 4.1 commands give (BPref's scripts): "as the experiments progress only the
+# max_feedback parameter was changed", so reward_batch stays 100 whatever the budget (500 labels: 5 sessions).
+# Other envs use BPref's yaml defaults (config/train_PEBBLE.yaml). A script takes the values of the flags it has.
+PRESETS = {
+    "walker_walk": dict(
+        actor_lr=5e-4,
+        critic_lr=5e-4,
+        num_train_steps=500_000,
+        num_interact=20_000,
+        max_feedback=1000,
+        reward_batch=100,
+        reward_update=50,
+        num_unsup_steps=9000,
+    ),
+    "quadruped_walk": dict(
+        actor_lr=1e-4,
+        critic_lr=1e-4,
+        num_train_steps=1_000_000,
+        num_interact=30_000,
+        max_feedback=1000,
+        reward_batch=100,
+        reward_update=50,
+        num_unsup_steps=9000,
+    ),
+}
+YAML_DEFAULTS = dict(
+    actor_lr=1e-4,
+    critic_lr=1e-4,
+    num_train_steps=1_000_000,
+    num_interact=5000,
+    max_feedback=1400,
+    reward_update=200,
+    num_unsup_steps=5000,
+    hidden_dim=1024,
+    batch_size=1024,
+)
+# --preset small: PEBBLE at a scale one CPU core runs in minutes (docs/learning.md). It sets only what differs from
+# the paper scale; the seed steps (1000), the evaluation (every 10k steps, 10 episodes) and the env's learning rates
+# stay as they are, the replay capacity follows num_train_steps (60k), and any flag given on the command line wins.
+SMALL = dict(
+    hidden_dim=256,
+    batch_size=256,
+    num_train_steps=60_000,
+    num_unsup_steps=9000,
+    num_interact=6000,
+    max_feedback=180,
+    reward_batch=20,
+    reward_update=50,
+)
+
+
+def from_preset(name: str, other: str = ""):
+    """tyro annotation of a flag whose default comes from the presets: --help shows each env's value, the other
+    tasks' default (`other` where that is derived from other flags) and --preset small's value."""
+    default = other or str(YAML_DEFAULTS[name])
+    values = [f"{env} {v[name]}" for env, v in PRESETS.items() if name in v]
+    hint = ", ".join(values + [f"other tasks {default}"]) if values else default
+    if name in SMALL:
+        hint += f"; --preset small: {SMALL[name]}"
+    return tyro.conf.arg(
+        metavar="FLOAT" if isinstance(YAML_DEFAULTS.get(name), float) else "INT",
+        help_behavior_hint=f"(default: {hint})",
+    )
+
+
+def resolve(args):
+    """Fills every flag the user did not give: --preset small, then the env's preset, then BPref's defaults, then
+    the derived values (reward_batch max_feedback // 10, the replay capacity num_train_steps)."""
+    names = {f.name for f in dataclasses.fields(args)}
+    for values in (SMALL if args.preset == "small" else {}, PRESETS.get(args.env, {}), YAML_DEFAULTS):
+        given = {k: v for k, v in values.items() if k in names and getattr(args, k) is None}
+        args = dataclasses.replace(args, **given)
+    if "reward_batch" in names and args.reward_batch is None:
+        args = dataclasses.replace(args, reward_batch=args.max_feedback // 10)
+    if args.replay_buffer_capacity is None:
+        args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
+    return args
+
+
+def pretrain_end(args) -> int:
+    """The step at which state-entropy pre-training ends: the critic reset and PEBBLE's first feedback session."""
+    return args.num_seed_steps + args.num_unsup_steps
+
+
+@dataclass
+class RunArgs:
+    """The flags of a run that are not the algorithm's: the task, the seed, the scale, the run directory, the device."""
+
+    env: str = "walker_walk"
+    """dm_control suite task named domain_task (walker_walk, quadruped_walk, cheetah_run, ...)"""
+    seed: int = 1
+    """seed of every random stream (networks, replay sampling, queries, teacher, environments)"""
+    preset: Literal["paper", "small"] = "paper"
+    """scale: paper (the dissertation's section 4.1 commands on walker_walk and quadruped_walk,
+    BPref's defaults on other envs) or small (256-wide SAC, 60k steps, 180 queries in 9 sessions
+    of 20: minutes on one CPU core)"""
+    output_dir: str = "runs"
+    """root of the run directories runs/{env}/{variant}/feedback{N}/seed{S}/"""
+    tag: str = ""
+    """optional suffix of the variant directory, to keep runs with other flags apart"""
+    overwrite: bool = False
+    """replace an existing run directory"""
+    resume: Literal["auto", "never"] = "auto"
+    """auto: continue from the run directory's checkpoint if there is one; never: refuse an existing run"""
+    checkpoint_every: int = 20000
+    """environment steps between checkpoints (one is also written at the end and on SIGTERM/SIGINT/SIGUSR1)"""
+    keep_checkpoints: bool = False
+    """keep checkpoint.pt and checkpoint.prev.pt after the run finished (otherwise they go once DONE is written)"""
+    progress_every: float = 300.0
+    """seconds between progress lines when the output is not a terminal (tee, Slurm, nohup); a terminal gets a bar"""
+    cuda: bool = True
+    """use the GPU when one is available"""
+    torch_deterministic: bool = True
+    """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
+    num_threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
+    capture_video: bool = False
+    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF to TensorBoard)"""
+    compile: bool = False
+    """torch.compile the SAC update, the actor's acting path and the reward ensemble's forward (the same numbers
+    as eager within float rounding; docs/speed.md measures what it gains)"""
+    cudagraphs: bool = False
+    """with --compile on CUDA: also capture the compiled SAC update in CUDA graphs (reduce-overhead)"""
+
+
+@dataclass
+class FeedbackArgs(RunArgs):
+    """RunArgs and who answers the queries: the simulated teacher, a person on the labelling page, a label store."""
+
+    teacher: Literal["oracle", "human", "replay"] = "oracle"
+    """who answers the queries: the simulated B-Pref teacher (the --teacher-* flags), a person in the browser
+    page this run serves (docs/human-labelling.md), or the answers stored in --labels"""
+    labels: str = ""
+    """--teacher replay: the label store (an earlier run's labels.jsonl) that answers this run's queries"""
+    preload_labels: Tuple[str, ...] = ()
+    """label stores whose labelled pairs start the preference buffer (a reusable preference data set)"""
+    show_queries: bool = False
+    """with --teacher oracle: render each session's clips, serve the page and store the oracle's answers as a
+    person's would be, without waiting"""
+    label_host: str = "127.0.0.1"
+    """address the labelling page binds (a cluster node's page is reached by SSH port forwarding)"""
+    label_port: int = 0
+    """port of the labelling page (0: a free one; the URL is printed)"""
+    teacher_beta: float = -1.0
+    """teacher rationality (Bradley-Terry temperature); <= 0 gives a perfectly rational teacher"""
+    teacher_gamma: float = 1.0
+    """myopic teacher discount (1: not myopic)"""
+    teacher_eps_mistake: float = 0.0
+    """probability that the teacher flips a label"""
+    teacher_eps_skip: float = 0.0
+    """skip-threshold factor of the mean segment return (0: never skip)"""
+    teacher_eps_equal: float = 0.0
+    """equal-threshold factor of the mean segment return (0: never 'equal')"""
+
+
+def check_positive(args, positive: tuple = (), nonnegative: tuple = (), unit: tuple = ()) -> None:
+    """Raises ValueError, naming the flag, unless each of `positive` is > 0, each of `nonnegative` >= 0 and each of
+    `unit` in [0, 1]."""
+    for names, ok, rule in ((positive, lambda v: v > 0, "positive"), (nonnegative, lambda v: v >= 0, ">= 0")):
+        for name in names:
+            if not ok(getattr(args, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+    for name in unit:
+        if not 0 <= getattr(args, name) <= 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+
+
+def validate_run(args, episode_length: int) -> None:
+    """Raises ValueError with a one-line message for a run flag (RunArgs, FeedbackArgs) that cannot give a sensible
+    run; the scripts check their algorithm's flags themselves."""
+    import torch
+
+    check_positive(args, ("checkpoint_every",), ("num_threads",))
+    if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
+        raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
+    if not isinstance(args, FeedbackArgs):
+        return
+    if not 0 < args.teacher_gamma <= 1:
+        raise ValueError(f"--teacher-gamma must be in (0, 1], got {args.teacher_gamma}")
+    check_positive(args, unit=("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal"))
+    if (args.teacher == "replay") != bool(args.labels):
+        raise ValueError("--teacher replay needs --labels PATH, and --labels needs --teacher replay")
+    for path in ((args.labels,) if args.labels else ()) + args.preload_labels:
+        if not Path(path).is_file():
+            raise ValueError(f"label store {path} does not exist")
+    if args.show_queries and args.teacher != "oracle":
+        raise ValueError("--show-queries shows the oracle's labelling; --teacher human shows every query anyway")
+    if not 0 <= args.label_port <= 65535:
+        raise ValueError(f"--label-port must be in [0, 65535], got {args.label_port}")
+
+
+def renders(args) -> bool:
+    """Whether a run renders frames (the labelling page's clips, evaluation videos): MUJOCO_GL must then be egl."""
+    return getattr(args, "teacher", "") == "human" or getattr(args, "show_queries", False) or args.capture_video

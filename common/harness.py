@@ -1,0 +1,291 @@
+"""The run harness: what a script's main() does around the algorithm, through a few calls of one Run object.
+
+    run = Run(args, __file__, validate)      # every flag checked (one-line errors) before anything runs
+    run.open(device, schedule)               # config.json; a resumed run's checkpoint loaded, or the directory made
+    resumed = run.start(parts, rngs)         # a resumed run's parts restored bit for bit; logs, console, signals
+    ... the loop: run.tick, run.log_episode, run.log_eval, run.log_session, run.checkpoint_if_due ...
+    return run.finish(final_model)           # model_final.pt, DONE; the checkpoints removed
+
+The run directory layout and its files: docs/outputs.md; checkpoints and resume: docs/checkpoints.md.
+"""
+
+import dataclasses
+import json
+import platform
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import common
+from common import checkpoint
+from common.config import pretrain_end, renders, validate_run
+from common.env import DMCEnv
+from common.logger import Console, RunLogger, write_mp4
+from common.rundir import (
+    DONE,
+    KEPT_ON_RESTART,
+    check_flags,
+    create_run_dir,
+    plan_run_dir,
+    run_dir_for,
+    save_torch,
+    write_json,
+)
+
+TRAIN_COLUMNS = (
+    "step",
+    "episode",
+    "episode_reward",
+    "true_episode_reward",
+    "total_feedback",
+    "labeled_feedback",
+    "actor_loss",
+    "actor_entropy",
+    "actor_target_entropy",
+    "alpha_loss",
+    "alpha_value",
+    "batch_reward",
+    "critic_loss",
+    "critic_entropy",
+    "critic_entropy_max",
+    "critic_entropy_min",
+    "critic_norm_entropy",
+    "critic_norm_entropy_max",
+    "critic_norm_entropy_min",
+    "duration",
+    "sps",
+)
+EVAL_COLUMNS = (
+    "step",
+    "episode",
+    "episode_reward",
+    "episode_reward_std",
+    "true_episode_reward",
+    "total_feedback",
+    "labeled_feedback",
+    "wall_time",
+)
+SESSION_COLUMNS = (
+    "step",
+    "session",
+    "queries",
+    "labeled",
+    "total_feedback",
+    "labeled_feedback",
+    "reward_accuracy",
+    "reward_epochs",
+    "reward_pearson",
+    "reward_spearman",
+    "thres_skip",
+    "thres_equal",
+    "select_time",
+    "train_time",
+    "relabel_time",
+)
+
+
+def fail(script: str, message: str) -> None:
+    """The one-line error of a bad input, before anything is written: argparse's form and exit status 2."""
+    print(f"{script}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+class Run:
+    """One run of a script: its directory, config.json, logs and console, checkpoints and stop signals, the labeller.
+    `args` are resolved; `validate(args, episode_length)` raises ValueError for the script's own bad flags. The
+    constructor checks every flag and plans the run directory; a finished run has `finished` set (its summary in
+    `summary`) and nothing else to do."""
+
+    def __init__(self, args, script_file: str, validate):
+        self.args, self.script = args, Path(script_file).name
+        self.variant = Path(script_file).stem + (f"_{args.tag}" if args.tag else "")
+        self.feedback = getattr(args, "max_feedback", 0)  # sac_true_reward asks for none: runs/.../feedback0/
+        try:
+            check_flags(args)
+            common.use_renderer(renders(args))  # before the first environment imports dm_control
+            self.env = DMCEnv(args.env, args.seed)
+            validate_run(args, self.env.episode_length)
+            validate(args, self.env.episode_length)
+            self.dir = run_dir_for(args.output_dir, args.env, self.variant, self.feedback, args.seed)
+            self.plan = plan_run_dir(self.dir, args.overwrite, args.resume, dataclasses.asdict(args))
+        except ValueError as err:
+            self.fail(str(err))
+        self.finished = self.plan == "finished"
+        if self.finished:
+            print(f"{self.dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
+            self.summary = json.loads((self.dir / DONE).read_text())
+
+    def fail(self, message: str) -> None:
+        fail(self.script, message)
+
+    def configuration(self, device: torch.device, schedule: list) -> dict:
+        """The run's config.json: every flag, where and how it runs, and the feedback schedule it will follow
+        ((step, queries) per session; none without feedback). Warns when the budget does not fit into the run."""
+        args, asked = self.args, sum(n for _, n in schedule)
+        if self.feedback and asked < self.feedback:
+            print(
+                f"warning: only {len(schedule)} feedback sessions fit before --num-train-steps {args.num_train_steps}: "
+                f"{asked} of the {self.feedback} queries of --max-feedback will be asked",
+                file=sys.stderr,
+            )
+        config = dict(dataclasses.asdict(args), variant=self.variant, run_dir=str(self.dir), device=str(device))
+        config.update(episode_length=self.env.episode_length, python=platform.python_version())
+        config.update(torch=torch.__version__, threads=torch.get_num_threads())
+        if self.feedback:
+            config.update(sessions=len(schedule), session_steps=[s for s, _ in schedule])
+            config.update(session_queries=[n for _, n in schedule])
+        return config
+
+    def open(self, device: torch.device, schedule: list = ()) -> None:
+        """Prints the configuration, then loads the checkpoint of a resumed run (self.saved) or creates the run
+        directory of a new one and writes its config.json (self.saved None)."""
+        config = self.configuration(device, list(schedule))
+        print(json.dumps(config, indent=2))
+        self.saved = None
+        if self.plan == "resume":
+            try:
+                self.saved = checkpoint.load(self.dir)
+            except ValueError as err:
+                self.fail(str(err))
+            return
+        if self.plan == "restart":
+            print(f"{self.dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)
+        keep = KEPT_ON_RESTART if self.plan == "restart" else ()
+        try:
+            create_run_dir(self.dir, clear=self.plan == "restart" or self.args.overwrite, keep=keep)
+        except OSError as err:
+            self.fail(f"cannot create run directory {self.dir}: {err.strerror}")
+        write_json(self.dir / "config.json", config)
+
+    def preload_labels(self, obs_dim: int, act_dim: int):
+        """The labelled pairs of the --preload-labels stores (sa1, sa2, labels), checked against this run's segment
+        length and sizes; None without any."""
+        from common.human import LabelStore
+
+        stores = [LabelStore(Path(path)) for path in self.args.preload_labels]
+        pairs = [pairs for pairs in (store.pairs() for store in stores) if pairs is not None]
+        if not pairs:
+            return None
+        sa1, sa2, labels = (np.concatenate(parts) for parts in zip(*pairs))
+        shape = (self.args.segment, obs_dim + act_dim)
+        if sa1.shape[1:] != shape:
+            self.fail(f"--preload-labels holds segments of shape {sa1.shape[1:]}; this run's are {shape}")
+        return sa1, sa2, labels
+
+    def start(self, parts: dict, rngs: dict) -> bool:
+        """Restores a resumed run's parts and random generators (it continues bit for bit), opens the logs (a resume
+        truncates them to the checkpoint's rows) and the console, and turns SIGTERM, SIGINT and SIGUSR1 into a
+        checkpoint at the next step. `parts` (each with state_dict and load_state_dict) are what a checkpoint saves;
+        parts['progress'] is the loop's counters. Returns whether the run was resumed."""
+        self.parts, self.rngs, self.progress, args = parts, rngs, parts["progress"], self.args
+        if self.saved is not None:
+            try:
+                checkpoint.restore(parts, rngs, self.saved)
+            except ValueError as err:
+                self.fail(f"cannot resume: {err}")
+            print(f"resuming {self.dir} at step {self.progress.step}", file=sys.stderr)
+        tables = dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS)
+        if self.feedback:
+            tables.update(sessions=SESSION_COLUMNS)
+        resume = (self.saved["log_rows"], self.progress.step) if self.saved is not None else None
+        try:
+            self.logger = RunLogger(self.dir, tables, resume=resume, elapsed=self.progress.elapsed)
+        except ValueError as err:
+            self.fail(str(err))
+        phases = dict(seed=args.num_seed_steps, pretrain=pretrain_end(args), train=args.num_train_steps)
+        self.console = Console(phases, self.progress.step, args.progress_every, self.feedback)
+        self.stop = checkpoint.catch_stop_signals()  # the loop checks it at every step (checkpoint_if_due)
+        return self.saved is not None
+
+    def labeller(self):
+        """Who answers this run's queries (--teacher, --show-queries): common.human.Labeller."""
+        from common.human import Labeller
+
+        a = self.args
+        return Labeller(
+            a.teacher, self.dir, a.env, a.seed, a.show_queries, a.label_host, a.label_port, self.stop, a.labels or None
+        )
+
+    def tick(self) -> None:
+        p = self.progress
+        self.console.tick(p.step, p.last_eval, p.total_feedback)
+
+    def log_episode(self, update_means: dict, target_entropy: float, duration: float) -> None:
+        """The train.csv row of the episode that just ended (none for the episodes of random seed steps):
+        update_means are its SAC updates' mean metrics."""
+        p = self.progress
+        if p.step <= self.args.num_seed_steps:
+            return
+        row = dict(update_means, step=p.step, episode=p.episode, episode_reward=float(p.episode_reward))
+        row.update(true_episode_reward=p.true_episode_reward, total_feedback=p.total_feedback)
+        row.update(labeled_feedback=p.labeled_feedback, actor_target_entropy=target_entropy)
+        row.update(duration=duration, sps=p.episode_step / duration)
+        self.logger.log("train", row, p.step)
+
+    def log_eval(self, mean: float, std: float, frames) -> None:
+        """An evaluation's eval.csv row and console line, its video (frames, or None), and progress.last_eval."""
+        p, logger = self.progress, self.logger
+        if frames is not None:
+            (self.dir / "videos").mkdir(exist_ok=True)
+            write_mp4(self.dir / "videos" / f"eval_step{p.step}.mp4", frames, 30)
+            logger.video("eval/video", frames, p.step)
+        p.last_eval, p.last_eval_step = mean, p.step
+        row = dict(step=p.step, episode=p.episode, episode_reward=mean, episode_reward_std=std)
+        row.update(true_episode_reward=mean, total_feedback=p.total_feedback, labeled_feedback=p.labeled_feedback)
+        logger.log("eval", dict(row, wall_time=time.time() - logger.start), p.step)
+        episodes = self.args.num_eval_episodes
+        self.console.line(f"eval at step {p.step}: return {mean:.1f} +- {std:.1f} over {episodes} episodes")
+
+    def log_session(self, s: dict) -> None:
+        """A feedback session's sessions.csv row and console line."""
+        self.logger.log("sessions", s, s["step"])
+        self.console.line(
+            f"session {s['session']} at step {s['step']}: {s['queries']} queries, {s['labeled']} labelled, "
+            f"feedback {s['total_feedback']}/{self.feedback}, reward accuracy {s['reward_accuracy']:.3f} after "
+            f"{s['reward_epochs']} epochs, r_hat vs true reward: Pearson {s['reward_pearson']:.3f}, Spearman "
+            f"{s['reward_spearman']:.3f}, {s['select_time'] + s['train_time'] + s['relabel_time']:.1f} s"
+        )
+
+    def save_checkpoint(self) -> None:
+        t = time.time()
+        self.progress.elapsed = t - self.logger.start
+        size = checkpoint.save(self.dir, checkpoint.snapshot(self.parts, self.rngs, self.logger.row_counts()))
+        self.logger.tb.add_scalar("checkpoint/seconds", time.time() - t, self.progress.step)
+        self.logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, self.progress.step)
+
+    def checkpoint_if_due(self) -> None:
+        """At a step boundary: a checkpoint every checkpoint_every steps (the last step's is finish's); after a stop
+        signal a checkpoint, then exit with EXIT_PREEMPTED (the same command resumes)."""
+        step = self.progress.step
+        if not self.stop and (step % self.args.checkpoint_every or step >= self.args.num_train_steps):
+            return
+        self.save_checkpoint()
+        if self.stop:
+            self.logger.close()
+            self.console.close()
+            print(
+                f"stopped by {signal.Signals(self.stop[0]).name} at step {step}; checkpoint written to {self.dir}; run "
+                f"the same command to resume",
+                file=sys.stderr,
+            )
+            raise SystemExit(checkpoint.EXIT_PREEMPTED)
+
+    def finish(self, final_model: dict) -> dict:
+        """Writes the last checkpoint, model_final.pt and DONE (the run's summary), then removes the checkpoints
+        unless --keep-checkpoints."""
+        self.save_checkpoint()
+        save_torch(self.dir / "model_final.pt", final_model)
+        self.logger.close()
+        p = self.progress
+        summary = dict(step=p.step, episode=p.episode, final_eval_return=p.last_eval)
+        summary.update(total_feedback=p.total_feedback, labeled_feedback=p.labeled_feedback, sessions=p.sessions)
+        summary.update(wall_time=time.time() - self.logger.start)
+        write_json(self.dir / DONE, summary)
+        if not self.args.keep_checkpoints:
+            checkpoint.remove(self.dir)  # DONE and model_final.pt hold what a finished run is for
+        print(json.dumps(summary))
+        return summary
