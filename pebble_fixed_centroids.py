@@ -411,21 +411,21 @@ class ReplayBuffer:
         self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
-    def relabel(self, reward_model: nn.Module) -> None:
+    def relabel(self, reward_model: nn.Module, chunk: int = RELABEL_CHUNK) -> None:
         """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
-        for s in range(0, self.size, RELABEL_CHUNK):
-            e = min(s + RELABEL_CHUNK, self.size)
+        for s in range(0, self.size, chunk):
+            e = min(s + chunk, self.size)
             self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
 
 
 # ----------------------------------------------------------------------------------------------
 # Unsupervised pre-training: k-NN state-entropy reward
 # ----------------------------------------------------------------------------------------------
-def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = KNN_CHUNK) -> torch.Tensor:
     """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
     best = None
-    for s in range(0, len(ref), KNN_CHUNK):
-        d = torch.cdist(x, ref[s : s + KNN_CHUNK])
+    for s in range(0, len(ref), chunk):
+        d = torch.cdist(x, ref[s : s + chunk])
         d = d if best is None else torch.cat([best, d], dim=1)
         best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
     return best[:, k]

@@ -19,9 +19,17 @@ import torch  # noqa: E402
 import pebble_uniform as pu  # noqa: E402
 
 
-def bf16_everywhere(net, x, head=1):
-    """The old forward: every layer under autocast, the output rounded to bf16 and then cast to fp32."""
-    return net(x).float()
+def output_layers(agent) -> list:
+    """(module, its fp32 class) of every layer the scripts mark with common.speed.fp32 (the actor's and critics')."""
+    nets = (agent.actor, agent.critic, agent.critic_target)
+    return [(m, type(m)) for net in nets for m in net.modules() if getattr(type(m), "runs_in_fp32", False)]
+
+
+def set_heads(layers: list, fp32_heads: bool) -> None:
+    """The marked output layers in fp32 (the scripts), or under autocast like every other layer (before the fix:
+    the output rounded to bf16)."""
+    for module, fp32_class in layers:
+        module.__class__ = fp32_class if fp32_heads else fp32_class.__base__
 
 
 def main():
@@ -34,6 +42,7 @@ def main():
     args = pu.resolve(pu.Args(env="quadruped_walk", precision="bf16"))
     agent = pu.SAC(opts.obs_dim, opts.act_dim, args, torch.device("cpu"))
     n = args.batch_size
+    layers = output_layers(agent)
     batch = (
         torch.randn(n, opts.obs_dim),
         torch.rand(n, opts.act_dim) * 2 - 1,
@@ -41,16 +50,16 @@ def main():
         torch.randn(n, opts.obs_dim),
         torch.ones(n, 1),
     )
-    heads = {"fp32 heads": pu.fp32_head, "bf16 throughout": bf16_everywhere}
+    heads = {"fp32 heads": True, "bf16 throughout": False}
     times = {k: [] for k in heads}
     for rep in range(opts.reps + 2):  # two warm-up rounds
-        for name, fn in heads.items():
-            pu.fp32_head = fn
+        for name, fp32_heads in heads.items():
+            set_heads(layers, fp32_heads)
             t = time.perf_counter()
             agent.update(*batch, update_target=True)
             if rep >= 2:
                 times[name].append(time.perf_counter() - t)
-    pu.fp32_head = heads["fp32 heads"]
+    set_heads(layers, True)
     med = {k: statistics.median(v) for k, v in times.items()}
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, hidden {args.hidden_dim}x{args.hidden_depth}, "

@@ -63,7 +63,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
-from common import glibc  # noqa: E402
+from common import glibc, speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
@@ -279,7 +279,7 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
     rng = np.random.default_rng(seed)
     pool = fill_pool(module, data)
     dim = data["obs_dim"] + data["act_dim"]
-    model = module.RewardEnsemble(dim, args, CPU)
+    model = speed.fast_kernels(module.RewardEnsemble(dim, args, CPU))  # as the scripts' main() runs it
     prefs = module.PreferenceBuffer(budget, args.segment, dim, CPU)
     teacher = Teacher(
         args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal

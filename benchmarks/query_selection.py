@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from common import speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 
 SELECTORS = [
@@ -87,7 +88,7 @@ def bench(env_name: str, reps: int, episodes: int) -> list:
     for name in SELECTORS:
         mod = importlib.import_module(f"pebble_{name}")
         args = mod.resolve(mod.Args(env=env_name))
-        model = mod.RewardEnsemble(dim, args, torch.device("cpu"))
+        model = speed.fast_kernels(mod.RewardEnsemble(dim, args, torch.device("cpu")))
         rng = np.random.default_rng(0)
         prefs = mod.PreferenceBuffer(args.max_feedback, args.segment, dim, torch.device("cpu"))
         first = mod.sample_uniform(

@@ -34,15 +34,18 @@ def child(ensemble: str, variant: str, labels: int, dim: int, epochs: int) -> fl
     import torch
 
     import pebble_uniform as pu
+    from common import speed
 
     torch.set_num_threads(1)
-    undo = {"layer by layer": pu.AffineStack, "torch dropout": pu.Dropout, "torch PReLU": pu.PReLU}
+    undo = {"torch dropout": speed.Dropout, "torch PReLU": speed.PReLU}
     if variant in undo:  # the speed-up's module runs its torch base class's forward
         undo[variant].forward = undo[variant].__base__.forward
+    if variant == "layer by layer":  # the stack of linear layers stays the plain (fp32) layers
+        speed.is_linear_stack = lambda module: False
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     args = pu.resolve(pu.Args(ensemble=ensemble, precision="bf16"))
-    model = pu.RewardEnsemble(dim, args, torch.device("cpu"))
+    model = speed.fast_kernels(pu.RewardEnsemble(dim, args, torch.device("cpu")))
     prefs = pu.PreferenceBuffer(labels, args.segment, dim, torch.device("cpu"))
     shape = (labels, args.segment, dim)
     prefs.add(

@@ -38,6 +38,7 @@ import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
 import pebble_uniform as pu  # noqa: E402
+from common import speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 
@@ -158,6 +159,7 @@ def workload(env_name: str, args, device: torch.device, rng) -> SimpleNamespace:
     torch.manual_seed(0)
     w = SimpleNamespace(env=env, args=args, step=0, obs=env.reset())
     w.agent, w.model = pu.SAC(od, ad, args, device), pu.RewardEnsemble(od + ad, args, device)
+    speed.apply(args, w.agent, w.model)  # as main() does: the fast kernels, --compile
     w.buf, w.pre_buf = pu.ReplayBuffer(200_000, od, ad, device), pu.ReplayBuffer(10_000, od, ad, device)
     fill_buffer(w.buf, 200_000, rng)
     fill_buffer(w.pre_buf, 10_000, rng)

@@ -1,6 +1,7 @@
 """Flags, presets, bad input (one-line error before training, nothing written), run-directory safety."""
 
 import importlib
+from pathlib import Path
 
 import pytest
 import tyro
@@ -190,7 +191,7 @@ def assert_one_line_error(mod, argv, message, out, capsys):
         mod.main(tyro.cli(mod.Args, args=[*argv, "--output-dir", str(out)]))
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"{mod.VARIANT}.py: error:") and message in err[0], err
+    assert len(err) == 1 and err[0].startswith(f"{Path(mod.__file__).name}: error:") and message in err[0], err
     assert not out.exists()
 
 

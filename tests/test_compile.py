@@ -11,6 +11,7 @@ from conftest import ROOT, SMALL_FLAGS, read_csv
 
 sys.path.insert(0, str(ROOT))
 import pebble_uniform as pu  # noqa: E402
+from common import speed  # noqa: E402
 
 OBS, ACT, BATCH = 24, 6, 64  # walker_walk's sizes and the small flag set's batch: one inductor cache for all tests
 CLOSE = dict(rtol=1e-4, atol=1e-5)  # float rounding of a reordered sum, not a different computation
@@ -23,7 +24,9 @@ def twins(*flags):
         args = pu.resolve(tyro.cli(pu.Args, args=["--hidden-dim", "64", *flags, *extra]))
         torch.manual_seed(0)
         cpu = torch.device("cpu")
-        made.append((args, pu.SAC(OBS, ACT, args, cpu), pu.RewardEnsemble(OBS + ACT, args, cpu)))
+        agent, model = pu.SAC(OBS, ACT, args, cpu), pu.RewardEnsemble(OBS + ACT, args, cpu)
+        speed.apply(args, agent, model)  # as main() does
+        made.append((args, agent, model))
     return made
 
 

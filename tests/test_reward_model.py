@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import pebble_uniform as pu
+from common import speed
 from common.teacher import EQUAL, Teacher
 from conftest import ROOT
 
@@ -68,20 +69,23 @@ def test_diverse_ensemble_has_three_architectures_with_nonlinearities():
 def test_diverse_literal_is_figure_17_as_written():
     """Nets 2 and 3 have no nonlinearity before their output layer's activation (linear models of (s, a)), and
     dropout stays on when the ensemble predicts, so two predictions of the same input differ."""
-    model = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse-literal")), CPU)
+    plain = pu.RewardEnsemble(30, pu.resolve(pu.Args(ensemble="diverse-literal")), CPU)
+    assert [type(x).__name__ for x in plain.members[2]] == ["FP32Sequential", "Tanh"]  # as the script defines it
+    model = speed.fast_kernels(plain)  # what main() runs
     wn, drop, deep = model.members
     assert sum(isinstance(x, torch.nn.PReLU) for x in wn) == 3
-    assert [type(x).__name__ for x in drop] == ["Linear", "Dropout"] * 3 + ["Linear", "Tanh"]
+    assert [type(x).__name__ for x in drop] == ["Linear", "Dropout"] * 3 + ["FP32Linear", "Tanh"]
     assert [type(x).__name__ for x in deep] == ["AffineStack", "Tanh"]
-    assert [type(x).__name__ for x in deep[0]] == ["Linear"] * 10 and deep[0][-1].out_features == 1
+    assert all(isinstance(x, torch.nn.Linear) for x in deep[0]) and len(deep[0]) == 10
+    assert deep[0][-1].out_features == 1
     with torch.no_grad():  # linear: the pre-activation output of a mix is the mix of the outputs
         a, b = torch.randn(5, 30), torch.randn(5, 30)
         deep.eval()
         f = deep[:-1]  # the member without its output activation
         assert torch.allclose(f(0.3 * a + 0.7 * b), 0.3 * f(a) + 0.7 * f(b), atol=1e-5)
-        with torch.autocast("cpu", dtype=torch.bfloat16):  # the whole affine map is the fp32 head: no bf16 in it
-            r = pu.fp32_head(deep, a, head=2)
-        assert torch.equal(r, deep(a))
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # the whole affine map runs in fp32: no bf16 in it
+            r = deep(a)
+        assert r.dtype == torch.float32 and torch.equal(r, deep(a))
     x = torch.randn(7, 30)
     assert not torch.equal(model.predict(x), model.predict(x))
     sa = np.random.default_rng(0).normal(size=(4, 5, 30)).astype(np.float32)
@@ -95,7 +99,7 @@ def test_affine_stack_is_its_layers_applied_one_by_one(precision):
     """The literal deep net's nine linear layers, applied as one affine map, give the outputs and the gradients of
     every layer's parameters that applying them one by one gives (fp32: to rounding; bf16: to its 8-bit mantissa)."""
     torch.manual_seed(0)
-    stack = pu.AffineStack(*(torch.nn.Linear(d, 256) for d in [30] + [256] * 8))
+    stack = speed.AffineStack(*(torch.nn.Linear(d, 256) for d in [30] + [256] * 8))
     x = torch.randn(4, 50, 30)
     g = torch.randn(4, 50, 256)
     results = []
@@ -122,7 +126,7 @@ def test_prelu_is_torchs_bit_for_bit(precision):
     g = torch.randn(64, 50, 256)
     for slope in (0.25, -0.7):
         results = []
-        for prelu in (pu.PReLU(init=slope), torch.nn.PReLU(init=slope)):
+        for prelu in (speed.PReLU(init=slope), torch.nn.PReLU(init=slope)):
             linear.zero_grad()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
                 y = prelu(linear(x))
@@ -136,7 +140,7 @@ def test_dropout_keeps_each_element_with_probability_1_minus_p(dtype):
     """The scripts' Dropout on CPU: each output is 0 or x / (1 - p); the kept fraction is 1 - p within five
     standard errors in each of the four 16-bit lanes of a 64-bit draw (a draw whose top bit is never set fails
     the fourth); the gradient is the same mask; seeded, it repeats; evaluation mode and p = 0 are the identity."""
-    drop = pu.Dropout(0.2)
+    drop = speed.Dropout(0.2)
     x = (torch.rand(1001, 999) + 0.5).to(dtype).requires_grad_()  # 999,999 elements: not a multiple of 4
     torch.manual_seed(1)
     y = drop(x)
@@ -148,7 +152,7 @@ def test_dropout_keeps_each_element_with_probability_1_minus_p(dtype):
     assert torch.equal(x.grad, kept.to(dtype) * 1.25)
     torch.manual_seed(1)
     assert torch.equal(drop(x).detach(), y.detach()) and not torch.equal(drop(x).detach(), y.detach())
-    assert torch.equal(drop.eval()(x), x) and torch.equal(pu.Dropout(0.0)(x), x)
+    assert torch.equal(drop.eval()(x), x) and torch.equal(speed.Dropout(0.0)(x), x)
 
 
 def test_segment_returns_sum_member_rewards_over_the_segment():

@@ -2,6 +2,9 @@
 
 import ast
 import difflib
+import importlib.util
+import subprocess
+import sys
 
 import pytest
 
@@ -36,7 +39,7 @@ def test_banners_are_well_formed(script):
 def test_shared_lines_strip_only_the_regions():
     kept = shared_lines("pebble_uniform.py")
     assert not any("def select_queries" in line for line in kept)
-    assert any("def sample_uniform" in line for line in kept) and any("class SAC:" in line for line in kept)
+    assert any("def sample_uniform" in line for line in kept) and any("class SAC(Stateful):" in line for line in kept)
 
 
 @pytest.mark.parametrize("script", VARIANTS)
@@ -56,10 +59,9 @@ def top_level_sources(name: str) -> dict:
 
 
 def test_sac_true_reward_shares_the_baseline_code_verbatim():
-    """sac_true_reward.py has its own Args, resolve, validate, main and configuration; everything else it has is the
-    baseline's."""
+    """sac_true_reward.py has its own Args, validate and main; everything else it has is the baseline's."""
     base, sac = top_level_sources("pebble_uniform.py"), top_level_sources("sac_true_reward.py")
-    own = {"Args", "resolve", "validate", "main", "configuration"}
+    own = {"Args", "validate", "main"}
     shared = set(sac) - own
     assert {
         "SAC",
@@ -71,12 +73,36 @@ def test_sac_true_reward_shares_the_baseline_code_verbatim():
         "pretrain_update",
         "evaluate",
         "Progress",
-        "UpdateMetrics",
-        "plan_run",
-        "open_run_dir",
-        "open_logs",
-        "save_checkpoint",
-        "finish",
+        "mlp",
+        "orthogonal_init",
     } <= shared
     for name in sorted(shared):
         assert name in base and sac[name] == base[name], f"{name} drifted from pebble_uniform.py"
+
+
+def sync_tool():
+    spec = importlib.util.spec_from_file_location("sync_variants", ROOT / "scripts" / "sync_variants.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_sync_tool_finds_every_variant_in_sync():
+    proc = subprocess.run([sys.executable, "scripts/sync_variants.py", "--check"], cwd=ROOT, capture_output=True)
+    assert proc.returncode == 0, proc.stdout.decode() + proc.stderr.decode()
+
+
+def test_the_sync_tool_carries_a_shared_change_and_keeps_the_variant_regions():
+    tool = sync_tool()
+    base = (ROOT / "pebble_uniform.py").read_text()
+    changed = base.replace("LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0", "LOG_STD_MIN, LOG_STD_MAX = -6.0, 2.0")
+    assert changed != base
+    for script in VARIANTS:
+        src = (ROOT / script).read_text()
+        new = tool.synced_variant(changed, src, script)
+        assert "LOG_STD_MIN, LOG_STD_MAX = -6.0, 2.0" in new and "LOG_STD_MIN, LOG_STD_MAX = -5.0" not in new
+        assert tool.synced_variant(base, new, script) == src  # regions and docstring are the variant's own
+    sac = (ROOT / "sac_true_reward.py").read_text()
+    new = tool.synced_sac(changed.replace("def adam(params", "def adam(params "), sac)
+    assert "def adam(params " in new and new.count("def main(") == 1 and "snapshot_every" in new
+    assert tool.synced_sac(base, new) == sac
