@@ -8,11 +8,10 @@ P_e(segment 1 preferred) = sigmoid(R_e(seg1) - R_e(seg2)) (BPref reward_model.py
 candidate order). A reference for the dissertation's comparisons; it keeps BPref's ensemble (--ensemble pebble).
 """
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Annotated, Literal, NamedTuple, Optional, Union
+from typing import Annotated, Literal, NamedTuple, Optional
 
 import common  # noqa: F401  (sets MKL_CBWR before torch is imported)
 import numpy as np
@@ -23,11 +22,11 @@ import tyro
 
 from common import speed
 from common.checkpoint import Stateful
-from common.config import FeedbackArgs, check_positive, from_preset, pretrain_end, resolve
+from common.config import FeedbackArgs, from_preset, pretrain_end, resolve
 from common.env import EVAL_SEED_OFFSET, DMCEnv
-from common.harness import Run
+from common.harness import Progress, Run
 from common.logger import UpdateMetrics
-from common.metrics import average_ranks, pearson
+from common.metrics import reward_correlation
 from common.seeding import seed_everything
 from common.speed import fp32, to_device
 from common.teacher import EQUAL, Teacher
@@ -37,15 +36,13 @@ QUERY_POOL_EPISODES = 100  # reward_model.py max_size: queries come from the las
 REWARD_MINIBATCH = 128  # reward_model.py train_batch_size, whatever reward_batch is
 REWARD_STOP_ACCURACY = 0.97  # train_PEBBLE.py learn_reward: reward training stops once the mean accuracy exceeds it
 DROPOUT = 0.2  # the dissertation's listing (figure 17): the dropout net's rate
-# Rows per pass of the batched reward and k-NN computations: memory bounds, not maths (BPref's are 200 and 500;
-# docs/speed.md measured these on the CPU)
+# Rows per pass (memory bounds, not maths; BPref's are 200 and 500; docs/speed.md measured these on the CPU)
 RELABEL_CHUNK, KNN_CHUNK, SEGMENT_CHUNK_ROWS = 4096, 32768, 10_000
 
 
 @dataclass
 class Args(FeedbackArgs):
-    """PEBBLE's flags; the run's own (env, seed, preset, run directory, device, precision, who labels, the teacher)
-    are FeedbackArgs' (common/config.py). docs/flags.md lists every flag."""
+    """PEBBLE's flags; the run's own (env, seed, run directory, device, teacher) are FeedbackArgs' (docs/flags.md)."""
 
     num_seed_steps: int = 1000
     """steps of uniformly random actions at the start"""
@@ -124,54 +121,7 @@ def session_schedule(args: Args) -> list:
     return sessions
 
 
-def validate(args: Args, episode_length: int) -> None:
-    """Raises ValueError with a one-line message for a PEBBLE flag that cannot give a sensible run (the run's own
-    flags are checked by common.config.validate_run)."""
-    positive = ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch")
-    positive += ("ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency")
-    positive += ("num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency")
-    positive += ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature")
-    check_positive(args, positive, nonnegative=("num_seed_steps", "num_unsup_steps", "reset_update"))
-    if args.reward_batch <= 0:
-        raise ValueError(
-            f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)"
-        )
-    if args.reward_batch > args.max_feedback:
-        raise ValueError(
-            f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback} (the first "
-            f"session asks reward_batch queries: give a smaller --reward-batch)"
-        )
-    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
-        raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
-    first = pretrain_end(args)
-    if first >= args.num_train_steps:
-        raise ValueError(
-            f"the first feedback session (step num_seed_steps + num_unsup_steps = {first}) must come "
-            f"before --num-train-steps {args.num_train_steps}"
-        )
-    if first < episode_length:
-        raise ValueError(
-            f"num_seed_steps + num_unsup_steps = {first} leaves no complete episode "
-            f"({episode_length} steps) to draw the first queries from"
-        )
-    if args.replay_buffer_capacity < episode_length:
-        raise ValueError(
-            f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
-            f"({episode_length} steps)"
-        )
-    longest = episode_length - 1 if args.bpref_quirks else episode_length
-    if args.segment > longest:
-        raise ValueError(
-            f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)"
-        )
-    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
-        raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
-    validate_selection(args)  # the variant's own flags (its query-selection region)
-
-
-# ----------------------------------------------------------------------------------------------
-# SAC networks
-# ----------------------------------------------------------------------------------------------
+# -------- SAC networks ------------------------------------------------------------------------------------------------
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -230,15 +180,19 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
-# ----------------------------------------------------------------------------------------------
-# SAC
-# ----------------------------------------------------------------------------------------------
+def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One gradient step of `opt` on `loss`."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
+# -------- SAC ---------------------------------------------------------------------------------------------------------
 class SAC(Stateful):
     STATE = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt", "log_alpha")
 
     def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
-        self.args = args
-        self.device = device
+        self.args, self.device = args, device
         self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
         self.actor = Actor(*self.dims).to(device)
         self.reset_critic()
@@ -298,45 +252,31 @@ class SAC(Stateful):
     def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
         """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
         critic_loss = self.critic_loss(obs, act, reward, next_obs, not_done)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
+        optimise(self.critic_opt, critic_loss)
         self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
         actor_loss, logp, alpha = self.actor_loss(obs)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
+        optimise(self.actor_opt, actor_loss)
         self.critic.requires_grad_(True)
-
         alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
-
+        optimise(self.alpha_opt, alpha_loss)
         if update_target:
             with torch.no_grad():
                 torch._foreach_lerp_(
                     list(self.critic_target.parameters()), list(self.critic.parameters()), self.args.critic_tau
                 )
-        return dict(
-            critic_loss=critic_loss.detach(),
-            actor_loss=actor_loss.detach(),
-            alpha_loss=alpha_loss.detach(),
-            alpha_value=alpha,
-            actor_entropy=-logp.detach().mean(),
-            batch_reward=reward.mean(),
-        )
+        out = dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach())
+        return dict(out, alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
 
 
-class ReplayBuffer:
-    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring)."""
+class ReplayBuffer(Stateful):
+    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring). A checkpoint
+    holds next_obs only where it is not the next slot's obs (at episode ends)."""
+
+    STATE, ROWS, SHIFTED = ("idx", "size"), ("obs", "act", "reward", "not_done"), dict(next_obs="obs")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.capacity = capacity
-        self.device = device
-        self.idx = 0  # where the next transition goes
-        self.size = 0
+        self.capacity, self.device = capacity, device
+        self.idx, self.size = 0, 0  # where the next transition goes, how many are stored
         self.obs = torch.zeros((capacity, obs_dim), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.act = torch.zeros((capacity, act_dim), device=device)
@@ -348,32 +288,13 @@ class ReplayBuffer:
         i, o, a = self.idx, self.obs.shape[1], self.act.shape[1]
         row = to_device(np.concatenate([obs, act, next_obs]), self.device)  # one upload per step
         self.obs[i], self.act[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a :]
-        self.reward[i] = reward
-        self.not_done[i] = not_done
-        self.idx = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.reward[i], self.not_done[i] = reward, not_done
+        self.idx, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
 
     def sample(self, batch: int, rng: np.random.Generator):
         """Uniform with replacement over every stored transition."""
         i = to_device(rng.integers(0, self.size, size=batch), self.device)
         return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
-
-    def state_dict(self) -> dict:
-        """The stored transitions, compactly: next_obs only where it is not the next slot's obs (episode ends)."""
-        n = self.size
-        following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
-        differs = (self.next_obs[:n] != following).any(1)
-        kept = dict(obs=self.obs[:n], act=self.act[:n], reward=self.reward[:n], not_done=self.not_done[:n])
-        kept.update(next_at=differs.nonzero()[:, 0], next_obs=self.next_obs[:n][differs])
-        return dict({k: v.cpu() for k, v in kept.items()}, idx=self.idx, size=n)
-
-    def load_state_dict(self, state: dict) -> None:
-        n = self.size = state["size"]
-        self.idx = state["idx"]
-        for k in ("obs", "act", "reward", "not_done"):
-            getattr(self, k)[:n] = state[k].to(self.device)
-        self.next_obs[:n] = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
-        self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
     def relabel(self, reward_model: nn.Module, chunk: int = RELABEL_CHUNK) -> None:
@@ -383,9 +304,7 @@ class ReplayBuffer:
             self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
 
 
-# ----------------------------------------------------------------------------------------------
-# Unsupervised pre-training: k-NN state-entropy reward
-# ----------------------------------------------------------------------------------------------
+# -------- Unsupervised pre-training: k-NN state-entropy reward --------------------------------------------------------
 def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = KNN_CHUNK) -> torch.Tensor:
     """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
     best = None
@@ -429,22 +348,13 @@ def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: A
         dist = knn_distance(obs, buffer.obs[: buffer.size], args.top_k).unsqueeze(-1)
         stats.update(dist)
         intrinsic = dist / stats.std
-    metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)
-    metrics.update(
-        batch_reward=reward.mean(),
-        critic_entropy=dist.mean(),
-        critic_entropy_max=dist.max(),
-        critic_entropy_min=dist.min(),
-        critic_norm_entropy=intrinsic.mean(),
-        critic_norm_entropy_max=intrinsic.max(),
-        critic_norm_entropy_min=intrinsic.min(),
-    )
+    metrics = dict(agent.update(obs, act, intrinsic, next_obs, not_done, update_target), batch_reward=reward.mean())
+    for name, x in (("critic_entropy", dist), ("critic_norm_entropy", intrinsic)):  # the raw and normalised rewards
+        metrics.update({name: x.mean(), f"{name}_max": x.max(), f"{name}_min": x.min()})
     return metrics
 
 
-# ----------------------------------------------------------------------------------------------
-# Reward model: ensemble of MLPs on (s, a), Bradley-Terry preference predictor over segment returns
-# ----------------------------------------------------------------------------------------------
+# -------- Reward model: ensemble of MLPs on (s, a), Bradley-Terry preference predictor over segment returns -----------
 REWARD_HIDDEN, REWARD_DEPTH = 256, 3
 # Member architectures, cycled over the ensemble. The dissertation's listing (fig. 17) leaves its second and third
 # nets without a nonlinearity, which makes them linear models: "diverse" puts the activation between their layers
@@ -523,15 +433,13 @@ class PreferenceBuffer(Stateful):
     STATE, ROWS = ("size",), ("seg1", "seg2", "label")
 
     def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device):
-        self.seg1 = torch.zeros((capacity, segment, in_dim), device=device)
-        self.seg2 = torch.zeros((capacity, segment, in_dim), device=device)
+        self.seg1, self.seg2 = (torch.zeros((capacity, segment, in_dim), device=device) for _ in range(2))
         self.label = torch.zeros(capacity, dtype=torch.long, device=device)
         self.size = 0
 
     def add(self, sa1: np.ndarray, sa2: np.ndarray, labels: np.ndarray) -> None:
         s, e = self.size, self.size + len(labels)
-        self.seg1[s:e], self.seg2[s:e] = torch.as_tensor(sa1), torch.as_tensor(sa2)
-        self.label[s:e] = torch.as_tensor(labels)
+        self.seg1[s:e], self.seg2[s:e], self.label[s:e] = (torch.as_tensor(v) for v in (sa1, sa2, labels))
         self.size = e
 
 
@@ -543,7 +451,6 @@ def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng) -> f
     perms = [torch.from_numpy(rng.permutation(n)).to(model.device) for _ in model.members]
     correct = torch.zeros(len(model.members), device=model.device)
     for s in range(0, n, REWARD_MINIBATCH):
-        model.opt.zero_grad(set_to_none=True)
         loss = 0.0
         for e, member in enumerate(model.members):
             idx = perms[e][s : s + REWARD_MINIBATCH]
@@ -554,8 +461,7 @@ def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng) -> f
             labels = prefs.label[idx]
             loss = loss + preference_loss(logits, labels)
             correct[e] += (logits.argmax(-1) == labels.clamp(min=0)).sum()
-        loss.backward()
-        model.opt.step()
+        optimise(model.opt, loss)
     return (correct / n).mean().item()
 
 
@@ -570,23 +476,11 @@ def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng
     return acc, epochs
 
 
-def reward_correlation(model: RewardEnsemble, pool: "QueryPool") -> tuple:
-    """(Pearson, Spearman) of r_hat(s, a) with the true reward over every transition of the pool's complete
-    episodes: whether the feedback is working, before the returns move."""
-    episodes = pool.episodes()
-    x = pool.inputs[episodes].reshape(-1, pool.inputs.shape[-1])
-    true = pool.rewards[episodes].reshape(-1).astype(np.float64)
-    chunks = (
-        torch.as_tensor(x[s : s + SEGMENT_CHUNK_ROWS], device=model.device)
-        for s in range(0, len(x), SEGMENT_CHUNK_ROWS)
-    )
-    pred = np.concatenate([model.predict(c).cpu().numpy() for c in chunks]).astype(np.float64)
-    return pearson(pred, true), pearson(average_ranks(pred), average_ranks(true))
-
-
-class QueryPool:
+class QueryPool(Stateful):
     """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,); with state_dim,
     also MuJoCo's state at each step (T, state_dim), from which the clips a person labels are rendered."""
+
+    STATE, ROWS = ("slot", "t", "complete"), ("inputs", "rewards", "states")
 
     def __init__(self, max_episodes: int, episode_length: int, obs_dim: int, act_dim: int, state_dim: int = 0):
         self.slots = max_episodes + 1  # one more slot for the episode in progress
@@ -594,9 +488,7 @@ class QueryPool:
         self.rewards = np.zeros((self.slots, episode_length), dtype=np.float32)
         self.states = np.zeros((self.slots, episode_length, state_dim))
         self.obs_dim = obs_dim
-        self.slot = 0  # the episode in progress
-        self.t = 0  # its next step
-        self.complete = 0  # complete episodes stored
+        self.slot, self.t, self.complete = 0, 0, 0  # the episode in progress, its next step, complete episodes
 
     def add(self, obs, act, reward: float, done: bool, state=None) -> None:
         self.inputs[self.slot, self.t, : self.obs_dim] = obs
@@ -611,17 +503,15 @@ class QueryPool:
             self.complete = min(self.complete + 1, self.slots - 1)
             self.slot, self.t = (self.slot + 1) % self.slots, 0
 
-    def state_dict(self) -> dict:
-        """Only the slots written so far (they fill in order until the ring wraps)."""
-        used = min(self.complete + 1, self.slots)
-        return dict(vars(self), inputs=self.inputs[:used], rewards=self.rewards[:used], states=self.states[:used])
+    def rows_in_use(self) -> int:
+        """The slots written so far (they fill in order until the ring wraps)."""
+        return min(self.complete + 1, self.slots)
 
-    def load_state_dict(self, state: dict) -> None:
-        state = dict(state)
-        used = len(state["inputs"])
-        self.inputs[:used], self.rewards[:used] = state.pop("inputs"), state.pop("rewards")
-        self.states[:used] = state.pop("states")
-        vars(self).update(state)
+    def segments(self, episodes: np.ndarray, steps: np.ndarray) -> tuple:
+        """Inputs (n, H, D), true rewards (n, H) and (episode, first step) (n, 2) of the segments at those episode
+        slots (n,) and steps (n, H)."""
+        e = episodes[:, None]
+        return self.inputs[e, steps], self.rewards[e, steps], np.stack([episodes, steps[:, 0]], 1)
 
     def episodes(self) -> np.ndarray:
         """Slot indices of the complete episodes, oldest first."""
@@ -645,14 +535,8 @@ def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
     ep2, ep1 = (episodes[rng.integers(0, len(episodes), size=n)] for _ in range(2))
     high = horizon - args.segment + (0 if args.bpref_quirks else 1)
     t2, t1 = (rng.integers(0, high, size=n)[:, None] + np.arange(args.segment) for _ in range(2))
-    return Queries(
-        pool.inputs[ep1[:, None], t1],
-        pool.inputs[ep2[:, None], t2],
-        pool.rewards[ep1[:, None], t1],
-        pool.rewards[ep2[:, None], t2],
-        np.stack([ep1, t1[:, 0]], 1),
-        np.stack([ep2, t2[:, 0]], 1),
-    )
+    (sa1, r1, at1), (sa2, r2, at2) = (pool.segments(ep, t) for ep, t in ((ep1, t1), (ep2, t2)))
+    return Queries(sa1, sa2, r1, r2, at1, at2)
 
 
 # ==================================== VARIANT: QUERY SELECTION: begin ====================================
@@ -676,35 +560,7 @@ def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuff
 # ==================================== VARIANT: QUERY SELECTION: end ======================================
 
 
-# ----------------------------------------------------------------------------------------------
-# Main loop: PEBBLE's timeline
-# ----------------------------------------------------------------------------------------------
-@dataclass
-class Progress:
-    """The loop's counters and the episode in progress; saved in every checkpoint."""
-
-    step: int = 0
-    episode: int = 0
-    episode_step: int = 0
-    done: bool = True
-    obs: Optional[np.ndarray] = None  # the observation the next action is chosen from
-    episode_reward: Union[float, torch.Tensor] = 0.0  # sum of r_hat over the episode, as each step predicted it
-    true_episode_reward: float = 0.0
-    recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
-    total_feedback: int = 0
-    labeled_feedback: int = 0
-    sessions: int = 0
-    last_eval: float = float("nan")
-    last_eval_step: int = -1
-    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
-
-    def state_dict(self) -> dict:
-        return dict(dataclasses.asdict(self), episode_reward=float(self.episode_reward))
-
-    def load_state_dict(self, state: dict) -> None:
-        vars(self).update(state)
-
-
+# -------- Main loop: PEBBLE's timeline --------------------------------------------------------------------------------
 def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, labeller, args: Args, rng) -> dict:
     """Selects the session's n queries (the first session uniformly, BPref), has them labelled (the simulated teacher,
     a person or a label store: the labeller) and trains the reward ensemble on every label so far. Returns the
@@ -721,15 +577,15 @@ def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, label
     progress.labeled_feedback += len(labels)
     progress.sessions += 1
     accuracy, epochs = train_reward(reward_model, prefs, args, rng)
-    row = dict(step=progress.step, session=progress.sessions, queries=n, labeled=len(labels))
+    row = dict(step=progress.step, session=progress.sessions, queries=n, labeled=len(labels), reward_epochs=epochs)
     row.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
-    row.update(reward_accuracy=accuracy, reward_epochs=epochs, thres_skip=teacher.thres_skip)
-    return dict(row, thres_equal=teacher.thres_equal, select_time=t1 - t0, train_time=time.time() - t1)
+    row.update(reward_accuracy=accuracy, thres_skip=teacher.thres_skip, thres_equal=teacher.thres_equal)
+    return dict(row, select_time=t1 - t0, train_time=time.time() - t1)
 
 
 def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
-    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu), and the
-    first episode's frames with `video` (else None)."""
+    """Mean and std of the true return of `episodes` episodes of the deterministic policy tanh(mu); with `video`
+    the first episode's frames (else None)."""
     returns, frames = [], [] if video else None
     for episode in range(episodes):
         obs, done, total = env.reset(), False, 0.0
@@ -744,7 +600,7 @@ def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tup
 
 def main(args: Args) -> dict:
     args = resolve(args)
-    run = Run(args, __file__, validate)  # every flag is checked (one-line errors) before anything runs
+    run = Run(args, __file__, validate_selection)  # every flag is checked (one-line errors) before anything runs
     if run.finished:
         return run.summary
     env = run.env
@@ -764,9 +620,7 @@ def main(args: Args) -> dict:
     prefs = PreferenceBuffer(size, args.segment, env.obs_dim + env.act_dim, device)
     renders = args.teacher == "human" or args.show_queries  # the pool keeps MuJoCo's states for the clips
     pool = QueryPool(QUERY_POOL_EPISODES, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0)
-    teacher = Teacher(
-        args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal
-    )
+    teacher = Teacher.from_args(args)  # the simulated B-Pref teacher (--teacher-*)
     progress = Progress()  # the loop's counters and the episode in progress
     metrics = UpdateMetrics(device)  # SAC's losses and entropies of the episode in progress
     # what a checkpoint saves and a resume restores: each part has state_dict and load_state_dict
@@ -781,9 +635,7 @@ def main(args: Args) -> dict:
 
     while progress.step < args.num_train_steps:
         if progress.done:
-            progress.obs, progress.done = env.reset(), False
-            progress.episode, progress.episode_step = progress.episode + 1, 0
-            progress.episode_reward = progress.true_episode_reward = 0.0
+            progress.new_episode(env.reset())
             episode_start = time.time()
 
         if progress.step < args.num_seed_steps:

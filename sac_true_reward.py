@@ -12,11 +12,10 @@ reward is the only thing that differs.) Runs are written to runs/{env}/sac_true_
 with the baseline's eval.csv and train.csv columns (feedback counters 0) and no sessions.csv.
 """
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Annotated, Optional, Union
+from typing import Annotated, Optional
 
 import common  # noqa: F401  (sets MKL_CBWR before torch is imported)
 import numpy as np
@@ -27,9 +26,9 @@ import tyro
 
 from common import speed
 from common.checkpoint import Stateful
-from common.config import RunArgs, check_positive, from_preset, pretrain_end, resolve
+from common.config import RunArgs, from_preset, pretrain_end, resolve
 from common.env import EVAL_SEED_OFFSET, DMCEnv
-from common.harness import Run
+from common.harness import Progress, Run
 from common.logger import UpdateMetrics
 from common.rundir import save_torch
 from common.seeding import seed_everything
@@ -85,30 +84,6 @@ class Args(RunArgs):
     """replay buffer size (by default it never wraps)"""
     bpref_quirks: bool = True
     """BPref's running-std quirk of the pre-training normaliser (docs/algorithm.md); --no-bpref-quirks: corrected"""
-
-
-def validate(args: Args, episode_length: int) -> None:
-    """Raises ValueError with a one-line message for a SAC flag that cannot give a sensible run (the run's own flags
-    are checked by common.config.validate_run)."""
-    positive = ("num_train_steps", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency")
-    positive += ("num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency")
-    positive += ("actor_lr", "critic_lr", "alpha_lr", "init_temperature")
-    nonnegative = ("num_seed_steps", "num_unsup_steps", "reset_update", "snapshot_every")
-    check_positive(args, positive, nonnegative)
-    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
-        raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
-    if pretrain_end(args) >= args.num_train_steps:
-        raise ValueError(
-            f"num_seed_steps + num_unsup_steps = {pretrain_end(args)} must be "
-            f"below --num-train-steps {args.num_train_steps}"
-        )
-    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
-        raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
-    if args.replay_buffer_capacity < episode_length:
-        raise ValueError(
-            f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
-            f"({episode_length} steps)"
-        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -172,6 +147,13 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
+def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One gradient step of `opt` on `loss`."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
 # ----------------------------------------------------------------------------------------------
 # SAC
 # ----------------------------------------------------------------------------------------------
@@ -179,8 +161,7 @@ class SAC(Stateful):
     STATE = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt", "log_alpha")
 
     def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
-        self.args = args
-        self.device = device
+        self.args, self.device = args, device
         self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
         self.actor = Actor(*self.dims).to(device)
         self.reset_critic()
@@ -240,45 +221,31 @@ class SAC(Stateful):
     def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
         """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
         critic_loss = self.critic_loss(obs, act, reward, next_obs, not_done)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
+        optimise(self.critic_opt, critic_loss)
         self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
         actor_loss, logp, alpha = self.actor_loss(obs)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
+        optimise(self.actor_opt, actor_loss)
         self.critic.requires_grad_(True)
-
         alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
-
+        optimise(self.alpha_opt, alpha_loss)
         if update_target:
             with torch.no_grad():
                 torch._foreach_lerp_(
                     list(self.critic_target.parameters()), list(self.critic.parameters()), self.args.critic_tau
                 )
-        return dict(
-            critic_loss=critic_loss.detach(),
-            actor_loss=actor_loss.detach(),
-            alpha_loss=alpha_loss.detach(),
-            alpha_value=alpha,
-            actor_entropy=-logp.detach().mean(),
-            batch_reward=reward.mean(),
-        )
+        out = dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach())
+        return dict(out, alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
 
 
-class ReplayBuffer:
-    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring)."""
+class ReplayBuffer(Stateful):
+    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring). A checkpoint
+    holds next_obs only where it is not the next slot's obs (at episode ends)."""
+
+    STATE, ROWS, SHIFTED = ("idx", "size"), ("obs", "act", "reward", "not_done"), dict(next_obs="obs")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.capacity = capacity
-        self.device = device
-        self.idx = 0  # where the next transition goes
-        self.size = 0
+        self.capacity, self.device = capacity, device
+        self.idx, self.size = 0, 0  # where the next transition goes, how many are stored
         self.obs = torch.zeros((capacity, obs_dim), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.act = torch.zeros((capacity, act_dim), device=device)
@@ -290,32 +257,13 @@ class ReplayBuffer:
         i, o, a = self.idx, self.obs.shape[1], self.act.shape[1]
         row = to_device(np.concatenate([obs, act, next_obs]), self.device)  # one upload per step
         self.obs[i], self.act[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a :]
-        self.reward[i] = reward
-        self.not_done[i] = not_done
-        self.idx = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.reward[i], self.not_done[i] = reward, not_done
+        self.idx, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
 
     def sample(self, batch: int, rng: np.random.Generator):
         """Uniform with replacement over every stored transition."""
         i = to_device(rng.integers(0, self.size, size=batch), self.device)
         return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
-
-    def state_dict(self) -> dict:
-        """The stored transitions, compactly: next_obs only where it is not the next slot's obs (episode ends)."""
-        n = self.size
-        following = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
-        differs = (self.next_obs[:n] != following).any(1)
-        kept = dict(obs=self.obs[:n], act=self.act[:n], reward=self.reward[:n], not_done=self.not_done[:n])
-        kept.update(next_at=differs.nonzero()[:, 0], next_obs=self.next_obs[:n][differs])
-        return dict({k: v.cpu() for k, v in kept.items()}, idx=self.idx, size=n)
-
-    def load_state_dict(self, state: dict) -> None:
-        n = self.size = state["size"]
-        self.idx = state["idx"]
-        for k in ("obs", "act", "reward", "not_done"):
-            getattr(self, k)[:n] = state[k].to(self.device)
-        self.next_obs[:n] = self.obs[(torch.arange(n, device=self.device) + 1) % self.capacity]
-        self.next_obs[state["next_at"].to(self.device)] = state["next_obs"].to(self.device)
 
     @torch.inference_mode()
     def relabel(self, reward_model: nn.Module, chunk: int = RELABEL_CHUNK) -> None:
@@ -371,51 +319,18 @@ def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: A
         dist = knn_distance(obs, buffer.obs[: buffer.size], args.top_k).unsqueeze(-1)
         stats.update(dist)
         intrinsic = dist / stats.std
-    metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)
-    metrics.update(
-        batch_reward=reward.mean(),
-        critic_entropy=dist.mean(),
-        critic_entropy_max=dist.max(),
-        critic_entropy_min=dist.min(),
-        critic_norm_entropy=intrinsic.mean(),
-        critic_norm_entropy_max=intrinsic.max(),
-        critic_norm_entropy_min=intrinsic.min(),
-    )
+    metrics = dict(agent.update(obs, act, intrinsic, next_obs, not_done, update_target), batch_reward=reward.mean())
+    for name, x in (("critic_entropy", dist), ("critic_norm_entropy", intrinsic)):  # the raw and normalised rewards
+        metrics.update({name: x.mean(), f"{name}_max": x.max(), f"{name}_min": x.min()})
     return metrics
 
 
 # ----------------------------------------------------------------------------------------------
 # Main loop: PEBBLE's timeline without feedback
 # ----------------------------------------------------------------------------------------------
-@dataclass
-class Progress:
-    """The loop's counters and the episode in progress; saved in every checkpoint."""
-
-    step: int = 0
-    episode: int = 0
-    episode_step: int = 0
-    done: bool = True
-    obs: Optional[np.ndarray] = None  # the observation the next action is chosen from
-    episode_reward: Union[float, torch.Tensor] = 0.0  # sum of r_hat over the episode, as each step predicted it
-    true_episode_reward: float = 0.0
-    recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
-    total_feedback: int = 0
-    labeled_feedback: int = 0
-    sessions: int = 0
-    last_eval: float = float("nan")
-    last_eval_step: int = -1
-    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
-
-    def state_dict(self) -> dict:
-        return dict(dataclasses.asdict(self), episode_reward=float(self.episode_reward))
-
-    def load_state_dict(self, state: dict) -> None:
-        vars(self).update(state)
-
-
 def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
-    """Mean and std of the true return of `episodes` episodes with the deterministic policy tanh(mu), and the
-    first episode's frames with `video` (else None)."""
+    """Mean and std of the true return of `episodes` episodes of the deterministic policy tanh(mu); with `video`
+    the first episode's frames (else None)."""
     returns, frames = [], [] if video else None
     for episode in range(episodes):
         obs, done, total = env.reset(), False, 0.0
@@ -430,7 +345,7 @@ def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tup
 
 def main(args: Args) -> dict:
     args = resolve(args)
-    run = Run(args, __file__, validate)  # every flag is checked (one-line errors) before anything runs
+    run = Run(args, __file__)  # every flag is checked (one-line errors) before anything runs
     if run.finished:
         return run.summary
     env = run.env
@@ -453,9 +368,7 @@ def main(args: Args) -> dict:
 
     while progress.step < args.num_train_steps:
         if progress.done:
-            progress.obs, progress.done = env.reset(), False
-            progress.episode, progress.episode_step = progress.episode + 1, 0
-            progress.episode_reward = progress.true_episode_reward = 0.0
+            progress.new_episode(env.reset())
             episode_start = time.time()
 
         if progress.step < args.num_seed_steps:

@@ -57,19 +57,37 @@ def restore(parts: dict, generators: dict, state: dict) -> None:
 
 
 class Stateful:
-    """state_dict / load_state_dict from declared names, for a run's stateful parts. STATE: attributes saved as they
-    are (numbers, arrays, tensors, and parts with a state_dict of their own, saved as theirs); a tensor is restored on
-    the device of the one it replaces, in place where it requires grad. ROWS: fixed-capacity tensors of which only the
-    first `self.size` rows are in use, so only those are saved (size itself belongs in STATE)."""
+    """state_dict / load_state_dict from declared names, for a run's stateful parts.
+    STATE: attributes saved as they are (numbers, arrays, tensors, and parts with a state_dict of their own, saved as
+    theirs); a tensor is restored on the device of the one it replaces, in place where it requires grad.
+    ROWS: fixed-capacity arrays or tensors of which only the first rows_in_use() rows are saved (`size` by default).
+    SHIFTED: {name: of}: rows of `name` saved only where they differ from the next row of `of` (a ring of consecutive
+    transitions, whose next observation is the next row's observation but at an episode's end)."""
 
     STATE: tuple = ()
     ROWS: tuple = ()
+    SHIFTED: dict = {}
+
+    def rows_in_use(self) -> int:
+        return self.size
+
+    def following(self, name: str, n: int):
+        """Row i + 1 of `name` (modulo its length) for each i < n."""
+        rows = getattr(self, name)
+        return rows[(torch.arange(n, device=rows.device) + 1) % len(rows)]
 
     def state_dict(self) -> dict:
+        n = self.rows_in_use()
         state = {k: getattr(self, k) for k in self.STATE}
         state = {k: v.state_dict() if hasattr(v, "state_dict") else v for k, v in state.items()}
         state = {k: v.detach().clone() if torch.is_tensor(v) and v.requires_grad else v for k, v in state.items()}
-        return dict(state, **{k: getattr(self, k)[: self.size].cpu() for k in self.ROWS})
+        for k in self.ROWS:
+            rows = getattr(self, k)[:n]
+            state[k] = rows.cpu() if torch.is_tensor(rows) else rows
+        for k, of in self.SHIFTED.items():
+            differs = (getattr(self, k)[:n] != self.following(of, n)).any(1)
+            state.update({f"{k}_at": differs.nonzero()[:, 0].cpu(), k: getattr(self, k)[:n][differs].cpu()})
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         for k in self.STATE:
@@ -83,7 +101,12 @@ class Stateful:
                 setattr(self, k, state[k].to(current.device) if torch.is_tensor(current) else state[k])
         for k in self.ROWS:
             rows = getattr(self, k)
-            rows[: len(state[k])] = state[k].to(rows.device)
+            rows[: len(state[k])] = state[k].to(rows.device) if torch.is_tensor(rows) else state[k]
+        n = self.rows_in_use()
+        for k, of in self.SHIFTED.items():
+            rows = getattr(self, k)
+            rows[:n] = self.following(of, n)
+            rows[state[f"{k}_at"].to(rows.device)] = state[k].to(rows.device)
 
 
 def catch_stop_signals() -> list:

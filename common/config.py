@@ -165,31 +165,74 @@ class FeedbackArgs(RunArgs):
     """equal-threshold factor of the mean segment return (0: never 'equal')"""
 
 
-def check_positive(args, positive: tuple = (), nonnegative: tuple = (), unit: tuple = ()) -> None:
-    """Raises ValueError, naming the flag, unless each of `positive` is > 0, each of `nonnegative` >= 0 and each of
-    `unit` in [0, 1]."""
-    for names, ok, rule in ((positive, lambda v: v > 0, "positive"), (nonnegative, lambda v: v >= 0, ">= 0")):
-        for name in names:
-            if not ok(getattr(args, name)):
-                raise ValueError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
-    for name in unit:
-        if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+# Flags that must be > 0 / >= 0, of those a script has
+POSITIVE = ("num_train_steps", "num_interact", "max_feedback", "reward_update", "segment", "large_batch")
+POSITIVE += ("ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k", "eval_frequency")
+POSITIVE += ("num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency", "checkpoint_every")
+POSITIVE += ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature")
+NONNEGATIVE = ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads", "snapshot_every")
+UNIT = ("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal")  # in [0, 1]
 
 
-def validate_run(args, episode_length: int) -> None:
-    """Raises ValueError with a one-line message for a run flag (RunArgs, FeedbackArgs) that cannot give a sensible
-    run; the scripts check their algorithm's flags themselves."""
+def validate(args, episode_length: int) -> None:
+    """Raises ValueError with a one-line message for any flag that cannot give a sensible run (the scripts' and the
+    run's; a variant checks its own flags besides, in its query-selection region)."""
     import torch
 
-    check_positive(args, ("checkpoint_every",), ("num_threads",))
+    names = {f.name for f in dataclasses.fields(args)}
+    for name in (n for n in POSITIVE + NONNEGATIVE + UNIT if n in names):
+        value, flag = getattr(args, name), "--" + name.replace("_", "-")
+        if name in POSITIVE and not value > 0:
+            raise ValueError(f"{flag} must be positive, got {value}")
+        if name in NONNEGATIVE and value < 0:
+            raise ValueError(f"{flag} must be >= 0, got {value}")
+        if name in UNIT and not 0 <= value <= 1:
+            raise ValueError(f"{flag} must be in [0, 1], got {value}")
     if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
         raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
-    if not isinstance(args, FeedbackArgs):
-        return
+    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
+        raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
+    first = pretrain_end(args)
+    if first >= args.num_train_steps:
+        what = "the first feedback session (step num_seed_steps + num_unsup_steps" if "max_feedback" in names else ""
+        raise ValueError(
+            f"{what or 'num_seed_steps + num_unsup_steps'} = {first}{')' if what else ''} must come before "
+            f"--num-train-steps {args.num_train_steps}"
+        )
+    if args.replay_buffer_capacity < episode_length:
+        raise ValueError(
+            f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
+            f"({episode_length} steps)"
+        )
+    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
+        raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
+    if isinstance(args, FeedbackArgs):
+        validate_feedback(args, episode_length)
+
+
+def validate_feedback(args, episode_length: int) -> None:
+    """The feedback flags' part of validate: the schedule, the segments, the teacher, the labelling page."""
+    if args.reward_batch <= 0:
+        raise ValueError(
+            f"--reward-batch must be positive, got {args.reward_batch} (max_feedback // 10 when not given)"
+        )
+    if args.reward_batch > args.max_feedback:
+        raise ValueError(
+            f"--reward-batch {args.reward_batch} is above --max-feedback {args.max_feedback} (the first session asks "
+            f"reward_batch queries: give a smaller --reward-batch)"
+        )
+    if pretrain_end(args) < episode_length:
+        raise ValueError(
+            f"num_seed_steps + num_unsup_steps = {pretrain_end(args)} leaves no complete episode ({episode_length} "
+            f"steps) to draw the first queries from"
+        )
+    longest = episode_length - 1 if args.bpref_quirks else episode_length
+    if args.segment > longest:
+        raise ValueError(
+            f"--segment {args.segment} is longer than an episode allows ({longest} of {episode_length} steps)"
+        )
     if not 0 < args.teacher_gamma <= 1:
         raise ValueError(f"--teacher-gamma must be in (0, 1], got {args.teacher_gamma}")
-    check_positive(args, unit=("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal"))
     if (args.teacher == "replay") != bool(args.labels):
         raise ValueError("--teacher replay needs --labels PATH, and --labels needs --teacher replay")
     for path in ((args.labels,) if args.labels else ()) + args.preload_labels:

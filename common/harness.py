@@ -1,6 +1,6 @@
 """The run harness: what a script's main() does around the algorithm, through a few calls of one Run object.
 
-    run = Run(args, __file__, validate)      # every flag checked (one-line errors) before anything runs
+    run = Run(args, __file__, validate_selection)  # every flag checked (one-line errors) before anything runs
     run.open(device, schedule)               # config.json; a resumed run's checkpoint loaded, or the directory made
     resumed = run.start(parts, rngs)         # a resumed run's parts restored bit for bit; logs, console, signals
     ... the loop: run.tick, run.log_episode, run.log_eval, run.log_session, run.checkpoint_if_due ...
@@ -15,14 +15,16 @@ import platform
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional, Union
 
 import numpy as np
 import torch
 
 import common
 from common import checkpoint
-from common.config import pretrain_end, renders, validate_run
+from common.config import pretrain_end, renders, validate
 from common.env import DMCEnv
 from common.logger import Console, RunLogger, write_mp4
 from common.rundir import (
@@ -88,6 +90,38 @@ SESSION_COLUMNS = (
 )
 
 
+@dataclass
+class Progress:
+    """The loop's counters and the episode in progress, which the logs report; saved in every checkpoint."""
+
+    step: int = 0
+    episode: int = 0
+    episode_step: int = 0
+    done: bool = True
+    obs: Optional[np.ndarray] = None  # the observation the next action is chosen from
+    episode_reward: Union[float, torch.Tensor] = 0.0  # sum of r_hat over the episode, as each step predicted it
+    true_episode_reward: float = 0.0
+    recent_true_returns: list = dataclasses.field(default_factory=list)  # of the last 10 episodes: teacher thresholds
+    total_feedback: int = 0
+    labeled_feedback: int = 0
+    sessions: int = 0
+    last_eval: float = float("nan")
+    last_eval_step: int = -1
+    elapsed: float = 0.0  # wall-clock seconds of the run so far, over all its resumes
+
+    def new_episode(self, obs: np.ndarray) -> None:
+        """The counters at the start of an episode whose first observation is obs."""
+        self.obs, self.done = obs, False
+        self.episode, self.episode_step = self.episode + 1, 0
+        self.episode_reward = self.true_episode_reward = 0.0
+
+    def state_dict(self) -> dict:
+        return dict(dataclasses.asdict(self), episode_reward=float(self.episode_reward))
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self).update(state)
+
+
 def fail(script: str, message: str) -> None:
     """The one-line error of a bad input, before anything is written: argparse's form and exit status 2."""
     print(f"{script}: error: {message}", file=sys.stderr)
@@ -96,11 +130,11 @@ def fail(script: str, message: str) -> None:
 
 class Run:
     """One run of a script: its directory, config.json, logs and console, checkpoints and stop signals, the labeller.
-    `args` are resolved; `validate(args, episode_length)` raises ValueError for the script's own bad flags. The
+    `args` are resolved; `validate_own(args)` raises ValueError for a variant's own bad flags. The
     constructor checks every flag and plans the run directory; a finished run has `finished` set (its summary in
     `summary`) and nothing else to do."""
 
-    def __init__(self, args, script_file: str, validate):
+    def __init__(self, args, script_file: str, validate_own=lambda args: None):
         self.args, self.script = args, Path(script_file).name
         self.variant = Path(script_file).stem + (f"_{args.tag}" if args.tag else "")
         self.feedback = getattr(args, "max_feedback", 0)  # sac_true_reward asks for none: runs/.../feedback0/
@@ -108,8 +142,8 @@ class Run:
             check_flags(args)
             common.use_renderer(renders(args))  # before the first environment imports dm_control
             self.env = DMCEnv(args.env, args.seed)
-            validate_run(args, self.env.episode_length)
             validate(args, self.env.episode_length)
+            validate_own(args)
             self.dir = run_dir_for(args.output_dir, args.env, self.variant, self.feedback, args.seed)
             self.plan = plan_run_dir(self.dir, args.overwrite, args.resume, dataclasses.asdict(args))
         except ValueError as err:

@@ -2,6 +2,8 @@
 
 import numpy as np
 
+CHUNK_ROWS = 10_000  # (s, a) rows per prediction
+
 
 def pearson(a: np.ndarray, b: np.ndarray) -> float:
     """Pearson's correlation in float64; NaN when either side is constant."""
@@ -16,3 +18,16 @@ def average_ranks(x: np.ndarray) -> np.ndarray:
     ranks[np.argsort(x, kind="stable")] = np.arange(len(x))
     _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
     return (np.bincount(inverse, weights=ranks) / counts)[inverse]
+
+
+def reward_correlation(model, pool) -> tuple:
+    """(Pearson, Spearman) of the reward model's r_hat(s, a) (model.predict) with the true reward over every
+    transition of the query pool's complete episodes: whether the feedback is working, before the returns move."""
+    import torch
+
+    episodes = pool.episodes()
+    x = pool.inputs[episodes].reshape(-1, pool.inputs.shape[-1])
+    true = pool.rewards[episodes].reshape(-1).astype(np.float64)
+    chunks = (torch.as_tensor(x[s : s + CHUNK_ROWS], device=model.device) for s in range(0, len(x), CHUNK_ROWS))
+    pred = np.concatenate([model.predict(c).cpu().numpy() for c in chunks]).astype(np.float64)
+    return pearson(pred, true), pearson(average_ranks(pred), average_ranks(true))

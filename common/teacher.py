@@ -19,6 +19,17 @@ class Teacher:
     thres_skip: float = 0.0
     thres_equal: float = 0.0
 
+    @classmethod
+    def from_args(cls, args) -> "Teacher":
+        """The teacher of the --teacher-* flags."""
+        return cls(
+            args.teacher_beta,
+            args.teacher_gamma,
+            args.teacher_eps_mistake,
+            args.teacher_eps_skip,
+            args.teacher_eps_equal,
+        )
+
     def set_thresholds(self, mean_segment_return: float, first_session: bool, bpref_quirks: bool) -> None:
         """BPref multiplies by eps twice after the first session (train_PEBBLE.py:274-276 with reward_model.py:152-156);
         the quirk is kept by default."""

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BASELINE = "pebble_uniform.py"
 REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION")  # each between '<name>: begin' and '<name>: end' banners
 SAC = "sac_true_reward.py"
-SAC_OWN = {"Args", "validate", "main"}  # sac_true_reward.py's own top-level definitions (no feedback)
+SAC_OWN = {"Args", "main"}  # sac_true_reward.py's own top-level definitions (no feedback)
 
 
 def docstring_end(lines: list, src: str) -> int:

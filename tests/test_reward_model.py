@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import pebble_uniform as pu
-from common import speed
+from common import metrics, speed
 from common.teacher import EQUAL, Teacher
 from conftest import ROOT
 
@@ -212,11 +212,11 @@ def test_pearson_and_average_ranks_match_scipy():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=200), rng.normal(size=200)
     ties = np.round(rng.normal(size=200), 1)  # many ties
-    assert pu.pearson(a, b) == pytest.approx(stats.pearsonr(a, b)[0], abs=1e-12)
-    np.testing.assert_allclose(pu.average_ranks(ties), stats.rankdata(ties) - 1)
-    rho = pu.pearson(pu.average_ranks(ties), pu.average_ranks(b))
+    assert metrics.pearson(a, b) == pytest.approx(stats.pearsonr(a, b)[0], abs=1e-12)
+    np.testing.assert_allclose(metrics.average_ranks(ties), stats.rankdata(ties) - 1)
+    rho = metrics.pearson(metrics.average_ranks(ties), metrics.average_ranks(b))
     assert rho == pytest.approx(stats.spearmanr(ties, b)[0], abs=1e-12)
-    assert math.isnan(pu.pearson(np.ones(5), np.arange(5.0)))
+    assert math.isnan(metrics.pearson(np.ones(5), np.arange(5.0)))
 
 
 def test_reward_correlation_is_over_the_pools_complete_episodes():

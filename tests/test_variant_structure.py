@@ -59,9 +59,9 @@ def top_level_sources(name: str) -> dict:
 
 
 def test_sac_true_reward_shares_the_baseline_code_verbatim():
-    """sac_true_reward.py has its own Args, validate and main; everything else it has is the baseline's."""
+    """sac_true_reward.py has its own Args and main; everything else it has is the baseline's."""
     base, sac = top_level_sources("pebble_uniform.py"), top_level_sources("sac_true_reward.py")
-    own = {"Args", "validate", "main"}
+    own = {"Args", "main"}
     shared = set(sac) - own
     assert {
         "SAC",
