@@ -63,7 +63,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
-from common import glibc, speed  # noqa: E402
+from common import BF16_SLOW, glibc, native_bf16, speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
@@ -456,9 +456,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--precision",
         choices=["fp32", "bf16"],
-        default="bf16",
-        help="the scripts' --precision for the reward ensemble; bf16 (default) halves the runtime here, "
-        "fp32 is the scripts' default (docs/feedback-efficiency.md: both measured)",
+        default="bf16" if native_bf16() else "fp32",
+        help="the scripts' --precision for the reward ensemble; default bf16 on a CPU with native bf16 (AMX, "
+        "AVX512-BF16: half the runtime), fp32 on one without, where bf16 is far slower "
+        "(docs/feedback-efficiency.md: both measured)",
     )
     p.add_argument(
         "--reward-update",
@@ -586,6 +587,9 @@ def run_cell(task: tuple) -> tuple:
 
 def main(argv=None) -> int:
     opts = parse_args(argv)
+    if not native_bf16():
+        what = "warning: --precision bf16: " if opts.precision == "bf16" else "--precision fp32 (the default here): "
+        print(what + BF16_SLOW, file=sys.stderr)
     opts.out.mkdir(parents=True, exist_ok=True)
     check_out_dir(opts)
     start = time.time()

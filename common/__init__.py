@@ -17,11 +17,25 @@ import os
 
 
 def _cpu_has(flag: str) -> bool:
+    """Whether /proc/cpuinfo (CLEANPEBBLE_CPUINFO: another file, e.g. a test's fake CPU) lists the flag."""
     try:
-        with open("/proc/cpuinfo") as f:
+        with open(os.environ.get("CLEANPEBBLE_CPUINFO", "/proc/cpuinfo")) as f:
             return any(line.startswith("flags") and flag in line.split() for line in f)
     except OSError:
         return False
+
+
+def native_bf16() -> bool:
+    """Whether the CPU computes bf16 matmuls natively (AMX or AVX512-BF16). Without either, torch emulates them and
+    bf16 is far slower than fp32 (measured on a 2-core AVX2 EPYC: a 256-wide MLP step 41 ms against 2.1 ms,
+    docs/speed.md)."""
+    return _cpu_has("amx_bf16") or _cpu_has("avx512_bf16")
+
+
+BF16_SLOW = (
+    "this CPU has no native bf16 (no AMX, no AVX512-BF16 in its flags): torch emulates bf16 matmuls, far slower than "
+    "fp32 here (docs/speed.md)"
+)
 
 
 os.environ.setdefault("MUJOCO_GL", "disable")

@@ -77,7 +77,7 @@ class Stateful:
         return rows[(torch.arange(n, device=rows.device) + 1) % len(rows)]
 
     def state_dict(self) -> dict:
-        n = self.rows_in_use()
+        n = self.rows_in_use() if self.ROWS or self.SHIFTED else 0
         state = {k: getattr(self, k) for k in self.STATE}
         state = {k: v.state_dict() if hasattr(v, "state_dict") else v for k, v in state.items()}
         state = {k: v.detach().clone() if torch.is_tensor(v) and v.requires_grad else v for k, v in state.items()}
@@ -102,7 +102,7 @@ class Stateful:
         for k in self.ROWS:
             rows = getattr(self, k)
             rows[: len(state[k])] = state[k].to(rows.device) if torch.is_tensor(rows) else state[k]
-        n = self.rows_in_use()
+        n = self.rows_in_use() if self.SHIFTED else 0
         for k, of in self.SHIFTED.items():
             rows = getattr(self, k)
             rows[:n] = self.following(of, n)

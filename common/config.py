@@ -2,9 +2,10 @@
 fill the flags a user did not give (README, 'Presets'; docs/flags.md lists every flag)."""
 
 import dataclasses
+import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Tuple
+from typing import Literal, Optional, Tuple
 
 import tyro
 
@@ -133,6 +134,14 @@ class RunArgs:
     as eager within float rounding; docs/speed.md measures what it gains)"""
     cudagraphs: bool = False
     """with --compile on CUDA: also capture the compiled SAC update in CUDA graphs (reduce-overhead)"""
+    track: bool = False
+    """also log every scalar to Weights & Biases (pip install wandb; WANDB_MODE=offline needs no network)"""
+    wandb_project_name: str = "cleanpebble"
+    """W&B project of --track"""
+    wandb_entity: Optional[str] = None
+    """W&B entity (a team or user) of --track; by default yours"""
+    wandb_group: str = ""
+    """W&B group of --track; by default the run's variant and budget, e.g. pebble_uniform/feedback1000"""
 
 
 @dataclass
@@ -188,6 +197,8 @@ def validate(args, episode_length: int) -> None:
             raise ValueError(f"{flag} must be >= 0, got {value}")
         if name in UNIT and not 0 <= value <= 1:
             raise ValueError(f"{flag} must be in [0, 1], got {value}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise ValueError("--track logs to Weights & Biases: pip install wandb (or drop --track)")
     if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
         raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
     if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:

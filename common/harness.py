@@ -122,6 +122,13 @@ class Progress:
         vars(self).update(state)
 
 
+def precision_warning(precision: str, device: torch.device) -> Optional[str]:
+    """The warning of a bf16 run on a CPU that emulates bf16, else None."""
+    if precision == "bf16" and device.type == "cpu" and not common.native_bf16():
+        return f"warning: --precision bf16: {common.BF16_SLOW}; --precision fp32 is faster"
+    return None
+
+
 def fail(script: str, message: str) -> None:
     """The one-line error of a bad input, before anything is written: argparse's form and exit status 2."""
     print(f"{script}: error: {message}", file=sys.stderr)
@@ -179,6 +186,8 @@ class Run:
         directory of a new one and writes its config.json (self.saved None)."""
         config = self.configuration(device, list(schedule))
         print(json.dumps(config, indent=2))
+        if precision_warning(self.args.precision, device):
+            print(precision_warning(self.args.precision, device), file=sys.stderr)
         self.saved = None
         if self.plan == "resume":
             try:
@@ -227,13 +236,23 @@ class Run:
             tables.update(sessions=SESSION_COLUMNS)
         resume = (self.saved["log_rows"], self.progress.step) if self.saved is not None else None
         try:
-            self.logger = RunLogger(self.dir, tables, resume=resume, elapsed=self.progress.elapsed)
+            self.logger = RunLogger(self.dir, tables, resume, self.progress.elapsed, self.wandb_options())
         except ValueError as err:
             self.fail(str(err))
         phases = dict(seed=args.num_seed_steps, pretrain=pretrain_end(args), train=args.num_train_steps)
         self.console = Console(phases, self.progress.step, args.progress_every, self.feedback)
         self.stop = checkpoint.catch_stop_signals()  # the loop checks it at every step (checkpoint_if_due)
         return self.saved is not None
+
+    def wandb_options(self):
+        """start_wandb's options with --track, else None."""
+        a = self.args
+        if not a.track:
+            return None
+        group = a.wandb_group or f"{self.variant}/feedback{self.feedback}"
+        name = f"{a.env}/{self.variant}/feedback{self.feedback}/seed{a.seed}"
+        config = dataclasses.asdict(a)
+        return dict(project=a.wandb_project_name, entity=a.wandb_entity, group=group, name=name, config=config)
 
     def labeller(self):
         """Who answers this run's queries (--teacher, --show-queries): common.human.Labeller."""

@@ -59,11 +59,12 @@ class RunLogger:
     resume: (row counts per table, step) of a checkpoint to continue from; elapsed: the wall-clock seconds of its
     earlier parts, so that `start` is the run's start over all its resumes."""
 
-    def __init__(self, run_dir: Path, tables: dict, resume: tuple = None, elapsed: float = 0.0):
+    def __init__(self, run_dir: Path, tables: dict, resume: tuple = None, elapsed: float = 0.0, track: dict = None):
         from torch.utils.tensorboard import SummaryWriter
 
         self.start = time.time() - elapsed
         self.run_dir = run_dir
+        self.wandb = None if track is None else start_wandb(run_dir, **track)
 
         rows, step = resume if resume else ({}, None)
         self.tables = {
@@ -82,9 +83,15 @@ class RunLogger:
         return {name: t.rows for name, t in self.tables.items()}
 
     def _scalars(self, table: str, row: dict, step: int) -> None:
-        for key, value in row.items():
-            if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
-                self.tb.add_scalar(f"{table}/{key}", value, step)
+        scalars = {
+            f"{table}/{key}": value
+            for key, value in row.items()
+            if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool)
+        }
+        for tag, value in scalars.items():
+            self.tb.add_scalar(tag, value, step)
+        if self.wandb is not None:
+            self.wandb.log(scalars, step=step)
 
     def log(self, table: str, row: dict, step: int) -> None:
         self.tables[table].write(row)
@@ -109,6 +116,29 @@ class RunLogger:
         for t in self.tables.values():
             t.close()
         self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def start_wandb(run_dir: Path, project: str, entity, group: str, name: str, config: dict):
+    """A Weights & Biases run of --track, its files under run_dir/wandb. Its id is kept in run_dir/wandb_id, so a
+    resumed run continues the same W&B run."""
+    import wandb
+
+    id_file = run_dir / "wandb_id"
+    if not id_file.exists():
+        id_file.write_text(wandb.util.generate_id() + "\n")
+    run_id = id_file.read_text().strip()
+    return wandb.init(
+        project=project,
+        entity=entity,
+        group=group,
+        name=name,
+        config=config,
+        dir=str(run_dir),
+        id=run_id,
+        resume="allow",
+    )
 
 
 class UpdateMetrics:

@@ -44,6 +44,10 @@ IGNORED_FLAGS = (
     "label_host",
     "label_port",
     "capture_video",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "wandb_group",
 )
 MAX_SEED = 2**32 - 1 - EVAL_SEED_OFFSET  # dm_control seeds are 32-bit; the evaluation env uses seed + the offset
 TAG = re.compile(r"[A-Za-z0-9._-]*")

@@ -106,10 +106,15 @@ def flatten(obj, prefix: str = "") -> dict:
 
 
 def checkout(rev: str, into: Path) -> None:
-    """The files of commit `rev` in `into` (git archive: no worktree bookkeeping left behind)."""
+    """The files of commit `rev` in `into` (git archive: no worktree bookkeeping left behind); rev None: a copy of the
+    working tree's files (tracked and untracked, not ignored), so that edits during the runs do not reach them."""
     into.mkdir(parents=True)
-    archive = subprocess.run(["git", "archive", rev], cwd=ROOT, capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    if rev is None:
+        files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, capture_output=True)
+        archive = subprocess.run(["tar", "-c", "--null", "-T", "-"], cwd=ROOT, input=files.stdout, capture_output=True)
+    else:
+        archive = subprocess.run(["git", "archive", rev], cwd=ROOT, capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
 
 
 def main() -> int:
@@ -124,10 +129,11 @@ def main() -> int:
     out = (ROOT / args.out).resolve()
     before_out, after_out = out / commit[:12], out / "working-tree"
     with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "before"
+        tree, now = Path(tmp) / "before", Path(tmp) / "after"
         checkout(commit, tree)
+        checkout(None, now)
         todo = [("before", tree, c, before_out) for c in args.cases if not list((before_out / c).rglob("DONE"))]
-        todo += [("after", ROOT, c, after_out) for c in args.cases]
+        todo += [("after", now, c, after_out) for c in args.cases]
         with ThreadPoolExecutor(args.jobs) as pool:
             list(pool.map(lambda t: run_case(*t[1:]), todo))
     failed = 0

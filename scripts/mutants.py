@@ -50,13 +50,13 @@ MUTANTS = {
     "relabel_before_training": (
         "the buffer relabelled before the reward model learns the new labels",
         "                session = feedback_session(\n"
-        '                    progress, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]\n'
+        '                    progress, n, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]\n'
         "                )\n"
         "                # relabel the replay buffer with the new reward\n                t = time.time()\n"
         "                buffer.relabel(reward_model)\n",
         "                t = time.time()\n                buffer.relabel(reward_model)\n"
         "                session = feedback_session(\n"
-        '                    progress, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]\n'
+        '                    progress, n, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]\n'
         "                )\n",
     ),
     "relabel_partial": (
@@ -111,13 +111,18 @@ MUTANTS = {
     ),
     "pretrain_extrinsic": (
         "pre-training on the buffer's reward instead of the intrinsic one",
-        "metrics = agent.update(obs, act, intrinsic, next_obs, not_done, update_target)",
-        "metrics = agent.update(obs, act, reward, next_obs, not_done, update_target)",
+        "agent.update(obs, act, intrinsic, next_obs, not_done, update_target)",
+        "agent.update(obs, act, reward, next_obs, not_done, update_target)",
     ),
     "first_session_late": (
         "the first session one step late",
-        "unsup_end = args.num_seed_steps + args.num_unsup_steps",
-        "unsup_end = args.num_seed_steps + args.num_unsup_steps + 1",
+        "step, total = pretrain_end(args), args.reward_batch",
+        "step, total = pretrain_end(args) + 1, args.reward_batch",
+    ),
+    "reset_late": (
+        "the critic reset (and pre-training's end) one step late",
+        "unsup_end, queries_at = pretrain_end(args), dict(schedule)",
+        "unsup_end, queries_at = pretrain_end(args) + 1, dict(schedule)",
     ),
     "first_session_selected": (
         "the first session uses the variant's selector",
@@ -125,20 +130,20 @@ MUTANTS = {
         "select_queries(pool, reward_model, prefs, n, args, rng)",
         "queries = select_queries(pool, reward_model, prefs, n, args, rng)",
     ),
-    "interact_not_reset": (
-        "the interaction counter is not reset after a session",
-        "                progress.interact_count = 0\n",
-        "",
+    "sessions_one_step_apart_more": (
+        "later sessions num_interact + 1 steps apart",
+        "        step += args.num_interact\n",
+        "        step += args.num_interact + 1\n",
     ),
     "budget_not_clipped": (
         "the last session asks more than the budget left",
-        "min(args.reward_batch, args.max_feedback - progress.total_feedback)",
+        "min(args.reward_batch, args.max_feedback - total)",
         "args.reward_batch",
     ),
     "no_update_at_session_step": (
         "no SAC update at a later session's step",
         "            else:\n                # update the agent: SAC on the learned reward r_hat\n",
-        "            elif progress.interact_count:\n"
+        "            elif progress.step not in queries_at:\n"
         "                # update the agent: SAC on the learned reward r_hat\n",
     ),
     "eval_not_at_end": (

@@ -1,6 +1,8 @@
 """The README stays a few screens and every page it moved to docs/ is reachable; no link points nowhere."""
 
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -34,3 +36,18 @@ def test_relative_links_resolve(page):
         assert resolved.exists(), f"{page.name}: {target} does not exist"
         if anchor and resolved.suffix == ".md":
             assert anchor in anchors(resolved), f"{page.name}: no heading #{anchor} in {resolved.name}"
+
+
+def test_the_flag_tables_of_docs_flags_md_are_the_scripts_flags():
+    proc = subprocess.run([sys.executable, "scripts/flags_doc.py", "--check"], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_flag_tables_name_every_flag_of_every_script():
+    import dataclasses
+    import importlib
+
+    page = (ROOT / "docs" / "flags.md").read_text()
+    for path in [*ROOT.glob("pebble_*.py"), ROOT / "sac_true_reward.py"]:
+        for field in dataclasses.fields(importlib.import_module(path.stem).Args):
+            assert f"`--{field.name.replace('_', '-')}`" in page, f"{path.name}: --{field.name} not in docs/flags.md"
