@@ -65,6 +65,7 @@ import torch  # noqa: E402
 import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
 from common import BF16_SLOW, glibc, native_bf16, speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
+from common.files import atomic_write  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
 
@@ -170,8 +171,7 @@ def make_pool(task: tuple) -> None:
     print(f"generating the episode pool for {env_name} in {d} (once)", file=sys.stderr)
     data, provenance = generate(env_name, d, QUICK if quick else FULL)
     (d / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
-    np.savez_compressed(d / "pool.tmp.npz", **data)
-    (d / "pool.tmp.npz").replace(d / "pool.npz")
+    atomic_write(d / "pool.npz", lambda f: np.savez_compressed(f, **data))
 
 
 def load_data(env_name: str, data_root: Path, quick: bool) -> dict:

@@ -1,7 +1,6 @@
 """Checkpoints: a run's parts and random generators, written atomically with the previous good one kept; stop
 signals turned into a checkpoint at the next step."""
 
-import os
 import random
 import signal
 import sys
@@ -9,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from common.files import atomic_write
 
 LATEST, PREVIOUS = "checkpoint.pt", "checkpoint.prev.pt"
 EXIT_PREEMPTED = 75  # exit status after a stop signal: checkpoint written, rerun the same command to resume
@@ -124,14 +125,6 @@ def catch_stop_signals() -> list:
     return stop
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def compact(obj):
     """obj with every tensor that is a view into a larger storage replaced by a copy of its own elements: on the
     CPU `buffer[:n].cpu()` is a view, and torch.save writes a view's whole storage (the buffer's capacity)."""
@@ -147,15 +140,8 @@ def compact(obj):
 def save(run_dir: Path, state: dict) -> int:
     """Writes run_dir/checkpoint.pt atomically; the one it replaces becomes checkpoint.prev.pt. Returns bytes.
     Tensors are written compactly (compact), so a checkpoint grows with the steps taken, not the capacity."""
-    tmp, latest = run_dir / (LATEST + ".tmp"), run_dir / LATEST
-    with open(tmp, "wb") as f:
-        torch.save(compact(state), f)
-        f.flush()
-        os.fsync(f.fileno())
-    if latest.exists():
-        latest.replace(run_dir / PREVIOUS)
-    tmp.replace(latest)
-    _fsync_dir(run_dir)
+    latest = run_dir / LATEST
+    atomic_write(latest, lambda f: torch.save(compact(state), f), previous=run_dir / PREVIOUS)
     return latest.stat().st_size
 
 

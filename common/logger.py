@@ -7,9 +7,10 @@ if the run had never stopped."""
 import collections
 import csv
 import math
-import os
 import time
 from pathlib import Path
+
+from common.files import atomic_write
 
 
 class CSVLog:
@@ -27,12 +28,7 @@ class CSVLog:
                 lines = f.readlines()
             if not lines or next(csv.reader(lines[:1])) != self.columns or len(lines) - 1 < keep_rows:
                 raise ValueError(f"{path} does not match its checkpoint (header or row count)")
-            tmp = path.with_name(path.name + ".tmp")
-            with open(tmp, "w", newline="") as f:
-                f.writelines(lines[: keep_rows + 1])
-                f.flush()
-                os.fsync(f.fileno())
-            tmp.replace(path)
+            atomic_write(path, lambda f: f.write("".join(lines[: keep_rows + 1]).encode()))
             self.rows = keep_rows
             self._file = open(path, "a", newline="")
             self._writer = csv.writer(self._file)

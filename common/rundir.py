@@ -10,6 +10,7 @@ from pathlib import Path
 
 from common import checkpoint
 from common.env import EVAL_SEED_OFFSET
+from common.files import atomic_write
 
 DONE = "DONE"  # marker file a finished run writes last (JSON with its final metrics)
 
@@ -114,22 +115,13 @@ def create_run_dir(path: Path, clear: bool, keep: tuple = ()) -> None:
     path.mkdir(parents=True, exist_ok=True)
 
 
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-
-
 def write_json(path: Path, obj) -> None:
     """Writes JSON atomically (temp file, fsync, rename): a reader never sees half a file."""
-    _atomic(path, lambda f: f.write((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()))
+    atomic_write(path, lambda f: f.write((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()))
 
 
 def save_torch(path: Path, obj) -> None:
     """torch.save, atomically."""
     import torch
 
-    _atomic(path, lambda f: torch.save(obj, f))
+    atomic_write(path, lambda f: torch.save(obj, f))

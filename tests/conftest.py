@@ -19,6 +19,30 @@ SMALL = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))  # {flag: value}: a test'
 FEEDBACK_FLAGS = ("--num-interact", "--max-feedback", "--reward-batch", "--reward-update")
 
 
+# The fast tier (`pytest -m "not slow"`) leaves out these modules, which run scripts or benchmarks end to end, and
+# every test that uses the small_runs fixture; a test elsewhere that runs a script carries @pytest.mark.slow itself.
+SLOW_MODULES = {
+    "test_compile",
+    "test_cuda",
+    "test_end_to_end",
+    "test_feedback_efficiency",
+    "test_host_syncs",
+    "test_human",
+    "test_learning",
+    "test_learning_benchmark",
+    "test_resume",
+    "test_sweep",
+    "test_timeline",
+    "test_track",
+}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.module.__name__ in SLOW_MODULES or "small_runs" in item.fixturenames:
+            item.add_marker(pytest.mark.slow)
+
+
 def argv(flags: dict) -> list:
     """{flag: value} as a command line."""
     return [x for kv in flags.items() for x in kv]

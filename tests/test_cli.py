@@ -1,13 +1,14 @@
 """Flags, presets, bad input (one-line error before training, nothing written), run-directory safety."""
 
 import importlib
+import json
 from pathlib import Path
 
 import pytest
 import tyro
 
 import pebble_uniform as pu
-from conftest import ROOT, SMALL_FLAGS, run_script
+from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS, read_csv, run_script
 
 ISSUE_FLAGS = """--env --seed --num-seed-steps --num-unsup-steps --num-train-steps --num-interact --max-feedback
 --reward-batch --reward-update --reward-lr --segment --large-batch --ensemble-size --activation --teacher-beta
@@ -238,9 +239,21 @@ def test_readme_documents_the_small_flag_set_the_tests_use():
     assert " ".join(SMALL_FLAGS) in " ".join((ROOT / "README.md").read_text().split())
 
 
+@pytest.mark.slow
 def test_a_budget_the_steps_cannot_spend_is_announced(tmp_path):
     proc = run_script("pebble_uniform.py", *SMALL_FLAGS, "--num-train-steps", "2100", "--output-dir", str(tmp_path))
     assert (
         "warning: only 2 feedback sessions fit before --num-train-steps 2100: 20 of the 30 queries of "
         "--max-feedback will be asked"
     ) in proc.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["pebble_uniform.py", "sac_true_reward.py"])
+def test_reset_update_0_is_bprefs_no_reset_updates(script, tmp_path):
+    """BPref accepts reset_update 0: the critic is reset and no update runs at that step (it crashed here once)."""
+    flags = SMALL_FLAGS if script == "pebble_uniform.py" else SAC_FLAGS
+    run_script(script, *flags, "--reset-update", "0", "--num-train-steps", "2000", "--output-dir", str(tmp_path))
+    done = next(tmp_path.rglob("DONE"))
+    train = read_csv(done.parent / "train.csv")
+    assert int(json.loads(done.read_text())["step"]) == 2000 and [int(r["step"]) for r in train] == [1000, 2000]

@@ -50,6 +50,7 @@ def test_the_feedback_efficiency_benchmark_defaults_to_the_cpus_precision(fake_c
     assert feedback_efficiency.parse_args(["--precision", "bf16"]).precision == "bf16"
 
 
+@pytest.mark.slow
 def test_a_real_bf16_run_prints_the_warning_before_training(tmp_path):
     fake = tmp_path / "cpuinfo"
     fake.write_text(f"flags\t\t: {FLAGS['epyc_avx2']}\n")

@@ -171,7 +171,7 @@ def synthetic_pairs(n, rng, w, segment=10):
     return sa1, sa2, sa1 @ w, sa2 @ w
 
 
-@pytest.mark.parametrize("ensemble", ["pebble", "diverse"])
+@pytest.mark.parametrize("ensemble", ["pebble", pytest.param("diverse", marks=pytest.mark.slow)])
 def test_reward_model_learns_a_synthetic_preference_task(ensemble):
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -239,6 +239,7 @@ def test_reward_correlation_is_over_the_pools_complete_episodes():
     assert pearson == pytest.approx(np.corrcoef(np.tanh(2 * true), true)[0, 1], abs=1e-6) and pearson < 0.999
 
 
+@pytest.mark.slow
 def test_reward_epoch_benchmark_times_every_variant_side_by_side():
     command = [sys.executable, str(ROOT / "benchmarks" / "reward_epoch.py"), "--reps", "1", "--labels", "20"]
     command += ["--epochs", "1", "--ensembles", "diverse-literal"]

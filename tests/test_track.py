@@ -13,7 +13,6 @@ import pebble_uniform as pu
 from conftest import ROOT, SMALL_FLAGS, read_csv
 
 pytest.importorskip("wandb")
-pytestmark = pytest.mark.slow
 TIMING = {"duration", "sps", "wall_time", "select_time", "train_time", "relabel_time"}
 
 

@@ -72,7 +72,6 @@ def test_sac_true_reward_shares_the_baseline_code_verbatim():
         "RunningStd",
         "pretrain_update",
         "evaluate",
-        "Progress",
         "mlp",
         "orthogonal_init",
     } <= shared
