@@ -122,6 +122,22 @@ class Progress:
         vars(self).update(state)
 
 
+def load_preload(args, obs_dim: int, act_dim: int):
+    """The labelled pairs of the --preload-labels stores (sa1, sa2, labels), None without any; ValueError for
+    segments of another length or size than this run's."""
+    from common.human import LabelStore
+
+    stores = [LabelStore(Path(path)) for path in args.preload_labels]
+    pairs = [pairs for pairs in (store.pairs() for store in stores) if pairs is not None]
+    if not pairs:
+        return None
+    sa1, sa2, labels = (np.concatenate(parts) for parts in zip(*pairs))
+    shape = (args.segment, obs_dim + act_dim)
+    if sa1.shape[1:] != shape:
+        raise ValueError(f"--preload-labels holds segments of shape {sa1.shape[1:]}; this run's are {shape}")
+    return sa1, sa2, labels
+
+
 def precision_warning(precision: str, device: torch.device) -> Optional[str]:
     """The warning of a bf16 run on a CPU that emulates bf16, else None."""
     if precision == "bf16" and device.type == "cpu" and not common.native_bf16():
@@ -205,19 +221,11 @@ class Run:
         write_json(self.dir / "config.json", config)
 
     def preload_labels(self, obs_dim: int, act_dim: int):
-        """The labelled pairs of the --preload-labels stores (sa1, sa2, labels), checked against this run's segment
-        length and sizes; None without any."""
-        from common.human import LabelStore
-
-        stores = [LabelStore(Path(path)) for path in self.args.preload_labels]
-        pairs = [pairs for pairs in (store.pairs() for store in stores) if pairs is not None]
-        if not pairs:
-            return None
-        sa1, sa2, labels = (np.concatenate(parts) for parts in zip(*pairs))
-        shape = (self.args.segment, obs_dim + act_dim)
-        if sa1.shape[1:] != shape:
-            self.fail(f"--preload-labels holds segments of shape {sa1.shape[1:]}; this run's are {shape}")
-        return sa1, sa2, labels
+        """The labelled pairs of the --preload-labels stores (load_preload), or None; a mismatch fails in one line."""
+        try:
+            return load_preload(self.args, obs_dim, act_dim)
+        except ValueError as err:
+            self.fail(str(err))
 
     def start(self, parts: dict, rngs: dict) -> bool:
         """Restores a resumed run's parts and random generators (it continues bit for bit), opens the logs (a resume

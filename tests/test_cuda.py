@@ -19,6 +19,7 @@ from test_resume import RUN, assert_same_run, command, interrupt
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device visible to torch here")
 sys.path.insert(0, str(ROOT))
 import pebble_uniform as pu  # noqa: E402
+from common import harness  # noqa: E402
 
 
 def test_the_small_runs_of_this_machine_ran_on_the_gpu(small_runs):
@@ -65,10 +66,10 @@ def unchecked(fn):
 def test_no_host_sync_in_the_env_step_loop(flags, tmp_path, monkeypatch):
     """Sync debug mode "error" (stricter than "warn": a sync raises, with its traceback) over the whole run, off only
     in the action (the env needs it), feedback sessions, episode ends, evaluations and checkpoints."""
-    for name in ("feedback_session", "reward_correlation", "log_session", "log_episode", "evaluate_and_log"):
+    for name in ("feedback_session", "reward_correlation", "evaluate"):
         monkeypatch.setattr(pu, name, unchecked(getattr(pu, name)))
-    for name in ("save_checkpoint", "finish", "open_logs"):
-        monkeypatch.setattr(pu, name, unchecked(getattr(pu, name)))
+    for name in ("log_session", "log_episode", "log_eval", "save_checkpoint", "finish", "start"):
+        monkeypatch.setattr(harness.Run, name, unchecked(getattr(harness.Run, name)))
     monkeypatch.setattr(pu.SAC, "act", unchecked(pu.SAC.act))
     monkeypatch.setattr(pu.SAC, "reset_critic", unchecked(pu.SAC.reset_critic))  # new networks, once per run
     args = tyro.cli(pu.Args, args=["--seed", "7", *SMALL_FLAGS, *flags, "--output-dir", str(tmp_path)])

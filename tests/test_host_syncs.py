@@ -2,7 +2,8 @@
 
 On a GPU every read of a device tensor on the host (.item(), .cpu(), float(t), ...) waits for all the work queued
 before it, so one per step serialises the loop. This test runs a real main() of the small flag set on the CPU and
-records every such read made by the script's own code, by call site. A site reached at least once per env step
+records every such read made by the script's own code or common/'s (the harness it calls), by call
+site. A site reached at least once per env step
 after the seed phase is a per-step read; the only one allowed is SAC.act's (the action). The CUDA half
 (torch.cuda.set_sync_debug_mode, which also sees reads inside PyTorch) is tests/test_cuda.py.
 """
@@ -22,14 +23,14 @@ POLICY_STEPS = int(FLAGS["--num-train-steps"]) - int(FLAGS["--num-seed-steps"])
 
 
 def reads_by_site(monkeypatch, module, argv) -> collections.Counter:
-    """Runs module.main(argv) and counts the host reads of tensors made directly from module's file."""
-    sites = collections.Counter()
+    """Runs module.main(argv) and counts the host reads of tensors made directly from module's file or common/."""
+    sites, common = collections.Counter(), str(ROOT / "common")
     for name in READS:
         original = getattr(torch.Tensor, name)
 
         def wrapper(self, *args, _original=original, _name=name, **kwargs):
             caller = sys._getframe(1)
-            if caller.f_code.co_filename == module.__file__:
+            if caller.f_code.co_filename == module.__file__ or caller.f_code.co_filename.startswith(common):
                 sites[(caller.f_code.co_name, caller.f_lineno, _name)] += 1
             return _original(self, *args, **kwargs)
 

@@ -22,6 +22,7 @@ import pytest
 import tyro
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from common.harness import load_preload
 from common.human import Labeller, LabelStore, Session, digest, export_npz
 from conftest import ROOT, SMALL, argv, read_csv, run_script
 from test_end_to_end import strip_timing
@@ -377,13 +378,9 @@ def test_show_queries_and_capture_video_render_without_changing_the_run(tmp_path
 
     # --preload-labels: what main() puts into the preference buffer before the first session
     args = pu.resolve(tyro.cli(pu.Args, args=[*HUMAN_FLAGS, "--preload-labels", str(run / "labels.jsonl")]))
-    sa1, sa2, labels = pu.load_preload(args, pu.DMCEnv("walker_walk", 0))
+    sa1, sa2, labels = load_preload(args, 24, 6)
     assert np.array_equal(sa1, np.concatenate([data["seg1_obs"], data["seg1_act"]], 2))
     assert list(labels) == [r["label"] for r in records]
-    with pytest.raises(SystemExit):  # segments of another length
-        pu.load_preload(
-            pu.resolve(
-                tyro.cli(pu.Args, args=[*HUMAN_FLAGS, "--segment", "40", "--preload-labels", str(run / "labels.jsonl")])
-            ),
-            pu.DMCEnv("walker_walk", 0),
-        )
+    with pytest.raises(ValueError, match="holds segments of shape"):  # segments of another length
+        other = [*HUMAN_FLAGS, "--segment", "40", "--preload-labels", str(run / "labels.jsonl")]
+        load_preload(pu.resolve(tyro.cli(pu.Args, args=other)), 24, 6)
