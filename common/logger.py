@@ -8,6 +8,7 @@ import collections
 import csv
 import math
 import time
+import uuid
 from pathlib import Path
 
 from common.files import atomic_write
@@ -123,7 +124,7 @@ def start_wandb(run_dir: Path, project: str, entity, group: str, name: str, conf
 
     id_file = run_dir / "wandb_id"
     if not id_file.exists():
-        id_file.write_text(wandb.util.generate_id() + "\n")
+        id_file.write_text(uuid.uuid4().hex[:12] + "\n")
     run_id = id_file.read_text().strip()
     return wandb.init(
         project=project,

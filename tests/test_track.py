@@ -46,13 +46,13 @@ def test_the_tracked_scalars_are_the_csv_rows_at_their_steps(tmp_path, monkeypat
     fake = types.ModuleType("wandb")  # an importable stand-in that records what the run logs
     fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
     fake.init = lambda **k: inits.append(k) or FakeRun()
-    fake.util = types.SimpleNamespace(generate_id=lambda: "fixedid")
     monkeypatch.setitem(sys.modules, "wandb", fake)
     flags = ["--seed", "2", *SMALL_FLAGS, "--output-dir", str(tmp_path), "--track", "--wandb-project-name", "proj"]
     pu.main(tyro.cli(pu.Args, args=[*flags, "--wandb-entity", "team", "--wandb-group", "grp"]))
     run = tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed2"
     assert len(inits) == 1 and inits[0]["project"] == "proj" and inits[0]["entity"] == "team"
-    assert inits[0]["group"] == "grp" and inits[0]["id"] == "fixedid" and inits[0]["config"]["seed"] == 2
+    assert inits[0]["group"] == "grp" and inits[0]["id"] == (run / "wandb_id").read_text().strip()
+    assert inits[0]["config"]["seed"] == 2 and inits[0]["dir"] == str(run) and inits[0]["resume"] == "allow"
     assert logged[-1] == "finished"
     for table in ("train", "eval", "sessions"):
         rows = [(s, v) for s, v in logged[:-1] if any(k.startswith(f"{table}/") for k in v)]
