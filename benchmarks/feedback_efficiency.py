@@ -46,6 +46,7 @@ Output under --out:
 import argparse
 import concurrent.futures
 import csv
+import dataclasses
 import importlib
 import json
 import multiprocessing
@@ -272,7 +273,7 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
         overrides["ensemble"] = opts.ensemble
     args = module.resolve(module.Args(env=opts.env_name, **{**overrides, **flags}))
     if opts.reward_update:
-        args = module.dataclasses.replace(args, reward_update=opts.reward_update)
+        args = dataclasses.replace(args, reward_update=opts.reward_update)
     test = test if test is not None else test_pairs(data, args.segment, opts.test_pairs)
     projection = projection or Projection(pair_features(test))
     torch.manual_seed(seed)
