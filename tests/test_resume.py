@@ -211,7 +211,11 @@ def test_sac_true_reward_resumes_exactly_too(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(7)
+    log = tmp_path / "b" / "walker_walk" / "sac_true_reward" / "feedback0" / "seed3" / "train.csv"
+    deadline = time.time() + 300  # the logs are opened just before the stop signals are caught (a loaded machine: long)
+    while not log.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(2)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=300) == EXIT_PREEMPTED
     resumed = subprocess.run([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, capture_output=True, text=True)
