@@ -202,8 +202,9 @@ class Run:
         directory of a new one and writes its config.json (self.saved None)."""
         config = self.configuration(device, list(schedule))
         print(json.dumps(config, indent=2))
-        if precision_warning(self.args.precision, device):
-            print(precision_warning(self.args.precision, device), file=sys.stderr)
+        warning = precision_warning(self.args.precision, device)
+        if warning:
+            print(warning, file=sys.stderr)
         self.saved = None
         if self.plan == "resume":
             try:
