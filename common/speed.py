@@ -7,6 +7,7 @@ with --compile. tests/test_reward_model.py and tests/test_compile.py hold each o
 numbers; docs/speed.md measures what each one gains.
 """
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -132,7 +133,5 @@ def to_device(x, device: torch.device) -> torch.Tensor:
     """A host array on the training device. On CUDA through pinned memory without blocking: the copy is queued
     behind the work already on the stream and the host goes on, so an env step costs no round trip but the
     action's (PyTorch's pinned-memory cache keeps the block until its copy is done)."""
-    import numpy as np
-
     x = torch.from_numpy(np.asarray(x))
     return x.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else x
