@@ -32,13 +32,25 @@ def command(out):
     ]
 
 
+def stamp(path):
+    """Which version of a file is there (None: none): a rewrite (atomic_write's rename) changes it."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
 def interrupt(out, sig, after, once=None):
-    """Starts the run, sends `sig` after `after` seconds (or, given `once`, as soon as that file exists: a loaded
-    machine may take longer); returns the exit status and stderr."""
+    """Starts the run and, once it has (re)written the file `once` (by default train.csv, which a run opens, and a
+    resumed run rewrites, just before it catches stop signals: a loaded machine takes seconds to import), waits
+    `after` seconds and sends `sig`; returns the exit status and stderr."""
+    once = once or out.joinpath(*RUN, "train.csv")
+    before = stamp(once)
     proc = subprocess.Popen(command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
-    while once is not None and not once.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
+    while stamp(once) == before and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
     time.sleep(after)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
@@ -59,7 +71,7 @@ def assert_same_run(a, b):
 def test_killed_and_resumed_runs_end_identical_to_the_uninterrupted_run(tmp_path, small_runs):
     run = tmp_path.joinpath(*RUN)
     statuses, resumed = [], 0
-    for sig, after in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.5), (signal.SIGTERM, 5.0), (signal.SIGKILL, 4.5)):
+    for sig, after in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 2.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 1.5)):
         if (run / "DONE").exists():  # a fast machine may finish during the later attempts
             break
         status, err = interrupt(tmp_path, sig, after)
