@@ -474,17 +474,6 @@ def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng) -> f
     return (correct / n).mean().item()
 
 
-def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
-    """Up to reward_update epochs, stopping once the training accuracy exceeds REWARD_STOP_ACCURACY; returns
-    (accuracy, epochs)."""
-    acc, epochs = float("nan"), 0
-    while prefs.size > 0 and epochs < args.reward_update:
-        acc, epochs = train_reward_epoch(model, prefs, rng), epochs + 1
-        if acc > REWARD_STOP_ACCURACY:
-            break
-    return acc, epochs
-
-
 class QueryPool(Stateful):
     """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,); with state_dim,
     also MuJoCo's state at each step (T, state_dim), from which the clips a person labels are rendered."""
@@ -613,7 +602,26 @@ def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuff
 # ==================================== VARIANT: QUERY SELECTION: end ======================================
 
 
-# -------- Main loop: PEBBLE's timeline --------------------------------------------------------------------------------
+# ==================================== VARIANT: REWARD LEARNING: begin ====================================
+def reward_data(env: DMCEnv, buffer: ReplayBuffer, size: int, renders: bool, args: Args, device) -> tuple:
+    """The query pool (the last QUERY_POOL_EPISODES complete episodes; with `renders` also MuJoCo's states, for the
+    clips a person labels) and the buffer of `size` labelled pairs."""
+    pool = QueryPool(QUERY_POOL_EPISODES, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0)
+    prefs = PreferenceBuffer(size, args.segment, env.obs_dim + env.act_dim, device)
+    return pool, prefs
+
+
+def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
+    """Up to reward_update epochs, stopping once the training accuracy exceeds REWARD_STOP_ACCURACY; returns
+    (accuracy, epochs)."""
+    acc, epochs = float("nan"), 0
+    while prefs.size > 0 and epochs < args.reward_update:
+        acc, epochs = train_reward_epoch(model, prefs, rng), epochs + 1
+        if acc > REWARD_STOP_ACCURACY:
+            break
+    return acc, epochs
+
+
 def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, labeller, args: Args, rng) -> dict:
     """Selects the session's n queries (the first session uniformly, BPref), has them labelled (the simulated teacher,
     a person or a label store: the labeller) and trains the reward ensemble on every label so far. Returns the
@@ -634,6 +642,20 @@ def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, label
     row.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
     row.update(reward_accuracy=accuracy, thres_skip=teacher.thres_skip, thres_equal=teacher.thres_equal)
     return dict(row, select_time=t1 - t0, train_time=time.time() - t1)
+
+
+# ==================================== VARIANT: REWARD LEARNING: end ======================================
+
+
+# -------- Main loop: PEBBLE's timeline --------------------------------------------------------------------------------
+# ==================================== VARIANT: SAC BATCH: begin ==========================================
+def sac_batch(buffer: ReplayBuffer, model: RewardEnsemble, pool: QueryPool, progress, args: Args, rng, reset: bool):
+    """The minibatch of one SAC update on the learned reward (`reset`: one of the reset_update updates right after
+    the critic reset): batch_size transitions uniform over the replay buffer, with the r_hat they hold."""
+    return buffer.sample(args.batch_size, rng)
+
+
+# ==================================== VARIANT: SAC BATCH: end ============================================
 
 
 def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
@@ -670,9 +692,8 @@ def main(args: Args) -> dict:
     speed.apply(args, agent, reward_model)  # fast CPU kernels of the reward nets; --compile (common/speed.py)
     preload = run.preload_labels(env.obs_dim, env.act_dim)  # labelled pairs of earlier runs, or None
     size = args.max_feedback + (0 if preload is None else len(preload[2]))
-    prefs = PreferenceBuffer(size, args.segment, env.obs_dim + env.act_dim, device)
     renders = args.teacher == "human" or args.show_queries  # the pool keeps MuJoCo's states for the clips
-    pool = QueryPool(QUERY_POOL_EPISODES, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0)
+    pool, prefs = reward_data(env, buffer, size, renders, args, device)  # the query pool, the labelled pairs
     teacher = Teacher.from_args(args)  # the simulated B-Pref teacher (--teacher-*)
     progress = Progress()  # the loop's counters and the episode in progress
     metrics = UpdateMetrics(device)  # SAC's losses and entropies of the episode in progress
@@ -719,12 +740,13 @@ def main(args: Args) -> dict:
                 agent.reset_critic()
                 out = None  # the last update's metrics are the step's (none with --reset-update 0)
                 for i in range(args.reset_update):
-                    batch = buffer.sample(args.batch_size, rngs["replay"])
+                    batch = sac_batch(buffer, reward_model, pool, progress, args, rngs["replay"], reset=True)
                     out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
                 metrics.add(out)
             else:
                 # update the agent: SAC on the learned reward r_hat
-                metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), update_target))
+                batch = sac_batch(buffer, reward_model, pool, progress, args, rngs["replay"], reset=False)
+                metrics.add(agent.update(*batch, update_target))
 
         next_obs, reward, progress.done = env.step(action)
         sa = to_device(np.concatenate([progress.obs, action]), device)

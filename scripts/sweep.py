@@ -32,6 +32,9 @@ KNOWN = {
     "disagreement",
     "entropy",
     "kcenter",
+    "qpa",
+    "surf",
+    "rune",
     SAC,
 }
 

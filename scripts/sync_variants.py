@@ -15,7 +15,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 BASELINE = "pebble_uniform.py"
-REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION")  # each between '<name>: begin' and '<name>: end' banners
+# each between '<name>: begin' and '<name>: end' banners
+REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: REWARD LEARNING", "VARIANT: SAC BATCH")
 SAC = "sac_true_reward.py"
 SAC_OWN = {"Args", "main"}  # sac_true_reward.py's own top-level definitions (no feedback)
 
@@ -38,11 +39,14 @@ def region(lines: list, name: str, where: str) -> tuple:
 
 
 def synced_variant(base_src: str, variant_src: str, where: str) -> str:
-    """The baseline's text with the variant's docstring and the inside of the variant's regions."""
+    """The baseline's text with the variant's docstring and the inside of the variant's regions (a region the variant
+    has no banners for, one the baseline just gained, gets the baseline's inside: the variant does not change it)."""
     base, own = base_src.splitlines(keepends=True), variant_src.splitlines(keepends=True)
     out = own[: docstring_end(own, variant_src)] + base[docstring_end(base, base_src) :]
     for name in REGIONS:
         b0, b1 = region(out, name, BASELINE)
+        if not any(f"{name}: begin" in line or f"{name}: end" in line for line in own):
+            continue
         v0, v1 = region(own, name, where)
         out = out[: b0 + 1] + own[v0 + 1 : v1] + out[b1:]
     return "".join(out)

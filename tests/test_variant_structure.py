@@ -10,9 +10,27 @@ import pytest
 
 from conftest import ROOT
 
-REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION")
+REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: REWARD LEARNING", "VARIANT: SAC BATCH")
 SCRIPTS = sorted(p.name for p in ROOT.glob("pebble_*.py"))
 VARIANTS = [s for s in SCRIPTS if s != "pebble_uniform.py"]
+
+
+# the methods that change more than query selection, and the regions each one changes
+CHANGES = {
+    "pebble_qpa.py": {"VARIANT ARGS", "VARIANT: REWARD LEARNING", "VARIANT: SAC BATCH"},
+    "pebble_surf.py": {"VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: REWARD LEARNING"},
+    "pebble_rune.py": {"VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: SAC BATCH"},
+}
+SELECTION_ONLY = {"VARIANT ARGS", "VARIANT: QUERY SELECTION"}  # the query selectors' regions
+
+
+def region_lines(name: str, region: str) -> list:
+    """The inside of one variant region of a script."""
+    lines = (ROOT / name).read_text().splitlines()
+    begin = [i for i, line in enumerate(lines) if f"{region}: begin" in line]
+    end = [i for i, line in enumerate(lines) if f"{region}: end" in line]
+    assert len(begin) == 1 and len(end) == 1 and begin[0] < end[0], f"{name}: banners of {region!r}"
+    return lines[begin[0] + 1 : end[0]]
 
 
 def shared_lines(name: str) -> list:
@@ -105,3 +123,15 @@ def test_the_sync_tool_carries_a_shared_change_and_keeps_the_variant_regions():
     new = tool.synced_sac(changed.replace("def adam(params", "def adam(params "), sac)
     assert "def adam(params " in new and new.count("def main(") == 1 and "snapshot_every" in new
     assert tool.synced_sac(base, new) == sac
+
+
+@pytest.mark.parametrize("script", VARIANTS)
+def test_a_variant_changes_only_the_regions_its_method_needs(script):
+    """A query selector changes the selection and its flags only; QPA, SURF and RUNE the regions CHANGES names."""
+    own = CHANGES.get(script, SELECTION_ONLY)
+    for region in REGIONS:
+        same = region_lines(script, region) == region_lines("pebble_uniform.py", region)
+        if region not in own:
+            assert same, f"{script} changes {region!r}, which its method leaves as PEBBLE's"
+        elif script in CHANGES:
+            assert not same, f"{script} is said to change {region!r} but has the baseline's"

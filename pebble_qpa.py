@@ -1,0 +1,811 @@
+"""QPA: PEBBLE with query-policy alignment (Hu, Li, Zhan, Jia, Zhang, ICLR 2024; huxiao09/QPA).
+
+    python pebble_qpa.py --env walker_walk --seed 1
+    python pebble_qpa.py --env quadruped_walk --preset small --seed 3
+
+Three changes to PEBBLE, each in its own banner region (docs/rivals.md gives the source of each and every default):
+- policy-aligned query selection: the query pool holds only the last max_reward_buffer_size (10) complete
+  episodes, which the current policy collected, and queries are drawn uniformly from it;
+- hybrid experience replay: while the feedback budget lasts, her_ratio (half) of every SAC batch comes from the
+  transitions of those recent episodes, the rest uniformly from the whole buffer;
+- temporal data augmentation: every reward minibatch holds data_aug_ratio (20) copies of each labelled pair, each
+  copy cropped to a random sub-snippet of 35 to 45 of its 50 steps; the reward trains for
+  ceil(reward_update_iters * labels / 128) minibatch steps, stopping at 98% running accuracy.
+QPA's reward model is one network (ensemble_size 1).
+"""
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Annotated, Literal, NamedTuple, Optional
+
+import common  # noqa: F401  (sets MKL_CBWR before torch is imported)
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+from common import speed
+from common.checkpoint import Stateful
+from common.config import FeedbackArgs, from_preset, pretrain_end, resolve
+from common.env import EVAL_SEED_OFFSET, DMCEnv
+from common.harness import Progress, Run
+from common.logger import UpdateMetrics
+from common.metrics import reward_correlation
+from common.seeding import seed_everything
+from common.speed import fp32, to_device
+from common.teacher import EQUAL, Teacher
+
+# Numbers BPref hard-codes (docs/algorithm.md), named once
+QUERY_POOL_EPISODES = 100  # reward_model.py max_size: queries come from the last 100 complete episodes (a FIFO)
+REWARD_MINIBATCH = 128  # reward_model.py train_batch_size, whatever reward_batch is
+REWARD_STOP_ACCURACY = 0.97  # train_PEBBLE.py learn_reward: reward training stops once the mean accuracy exceeds it
+DROPOUT = 0.2  # the dissertation's listing (figure 17): the dropout net's rate
+# Rows per pass (memory bounds, not maths; BPref's are 200 and 500; docs/speed.md measured these on the CPU)
+RELABEL_CHUNK, KNN_CHUNK, SEGMENT_CHUNK_ROWS = 4096, 32768, 10_000
+
+
+@dataclass
+class Args(FeedbackArgs):
+    """PEBBLE's flags; the run's own (env, seed, run directory, device, teacher) are FeedbackArgs' (docs/flags.md)."""
+
+    num_seed_steps: int = 1000
+    """steps of uniformly random actions at the start"""
+    num_unsup_steps: Annotated[Optional[int], from_preset("num_unsup_steps")] = None
+    """steps of state-entropy pre-training after the seed steps"""
+    num_train_steps: Annotated[Optional[int], from_preset("num_train_steps")] = None
+    """total environment steps"""
+    num_interact: Annotated[Optional[int], from_preset("num_interact")] = None
+    """environment steps between feedback sessions after the first"""
+    max_feedback: Annotated[Optional[int], from_preset("max_feedback")] = None
+    """query budget: total number of queries asked, skipped ones included"""
+    reward_batch: Annotated[Optional[int], from_preset("reward_batch", "max_feedback // 10")] = None
+    """queries per feedback session; BPref's scripts scale it with the budget (max_feedback //
+    10, ten sessions): --reward-batch 50 for 500 labels"""
+    reward_update: Annotated[Optional[int], from_preset("reward_update")] = None
+    """maximum reward-training epochs per session, early stop at 97% training accuracy"""
+    reward_lr: float = 3e-4
+    """Adam learning rate of the reward ensemble"""
+    segment: int = 50
+    """steps per query segment"""
+    large_batch: int = 10
+    """candidate pool multiplier: selectors that rank candidates draw large_batch * reward_batch pairs"""
+    ensemble_size: int = 3
+    """members of the reward ensemble"""
+    activation: Literal["tanh", "sig", "relu"] = "tanh"
+    """output activation of every reward-ensemble member"""
+    actor_lr: Annotated[Optional[float], from_preset("actor_lr")] = None
+    """actor Adam learning rate"""
+    critic_lr: Annotated[Optional[float], from_preset("critic_lr")] = None
+    """critic Adam learning rate"""
+    alpha_lr: float = 1e-4
+    """temperature Adam learning rate"""
+    batch_size: Annotated[Optional[int], from_preset("batch_size")] = None
+    """SAC minibatch size"""
+    hidden_dim: Annotated[Optional[int], from_preset("hidden_dim")] = None
+    """hidden units of the actor and critic MLPs"""
+    hidden_depth: int = 2
+    """hidden layers of the actor and critic MLPs"""
+    init_temperature: float = 0.1
+    """initial SAC temperature alpha"""
+    critic_tau: float = 0.005
+    """soft target-update rate"""
+    critic_target_update_frequency: int = 2
+    """environment steps between target-critic updates"""
+    discount: float = 0.99
+    """discount factor"""
+    top_k: int = 5
+    """k of the k-nearest-neighbour state-entropy reward"""
+    reset_update: int = 100
+    """SAC updates right after the critic reset at the first feedback session"""
+    eval_frequency: int = 10000
+    """environment steps between evaluations (at episode boundaries); a last one runs at the end"""
+    num_eval_episodes: int = 10
+    """episodes per evaluation, deterministic policy, on a separate env"""
+    replay_buffer_capacity: Annotated[Optional[int], from_preset("replay_buffer_capacity", "num_train_steps")] = None
+    """replay buffer size (by default it never wraps)"""
+    bpref_quirks: bool = True
+    """reproduce BPref's behaviour-changing quirks (docs/algorithm.md); --no-bpref-quirks for the corrected behaviour"""
+    # ============================== VARIANT ARGS: begin ==============================
+    ensemble: Literal["pebble", "diverse", "diverse-literal"] = "pebble"
+    """reward ensemble: pebble (identical members), diverse (the dissertation's three
+    architectures, corrected) or diverse-literal (its figure 17 as written: nets 2 and 3
+    linear, dropout also on when predicting)"""
+    ensemble_size: int = 1  # QPA's own default: it replaces PEBBLE's 3 above
+    """members of the reward ensemble (run_QPA.sh: 1, one network)"""
+    max_reward_buffer_size: int = 10
+    """policy-aligned query pool: queries come from the last this many complete episodes (run_QPA.sh: 10 on
+    every DMC task)"""
+    her_ratio: float = 0.5
+    """hybrid experience replay: while the feedback budget lasts, this share of every SAC batch is drawn from
+    the transitions of the query pool's episodes, the rest uniformly (run_QPA.sh: 0.5)"""
+    data_aug_ratio: int = 20
+    """temporal augmentation: cropped copies of each labelled pair in a reward minibatch (0: none, the whole
+    segments; run_QPA.sh: 20)"""
+    reward_update_iters: int = 2000
+    """QPA's reward_update: a session trains ceil(reward_update_iters * labels / 128) minibatch steps,
+    stopping once its running accuracy reaches 98% (run_QPA.sh: 2000); --reward-update (epochs) is unused"""
+    # ============================== VARIANT ARGS: end ================================
+
+
+def session_schedule(args: Args) -> list:
+    """(step, queries) of every feedback session the run will hold: the first when pre-training ends (never clipped),
+    then every num_interact steps while the budget lasts, the last one clipped to what is left."""
+    step, total = pretrain_end(args), args.reward_batch
+    sessions = [(step, args.reward_batch)]
+    while total < args.max_feedback and step + args.num_interact < args.num_train_steps:
+        step += args.num_interact
+        sessions.append((step, min(args.reward_batch, args.max_feedback - total)))
+        total += sessions[-1][1]
+    return sessions
+
+
+# -------- SAC networks ------------------------------------------------------------------------------------------------
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
+    """ReLU MLP; its output layer stays fp32 under bf16 autocast (common.speed.fp32)."""
+    layers, d = [], in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    layers.append(fp32(nn.Linear(d, out_dim)))
+    return nn.Sequential(*layers)
+
+
+def orthogonal_init(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):
+        nn.init.orthogonal_(m.weight)
+        nn.init.zeros_(m.bias)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian; log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, depth, 2 * act_dim)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs):
+        mu, raw = self.net(obs).chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1)
+        return mu, log_std
+
+    def sample(self, obs):
+        """Reparameterised action and its log-probability (exact tanh Jacobian), shape (B, 1)."""
+        mu, log_std = self(obs)
+        eps = torch.randn_like(mu)
+        u = mu + log_std.exp() * eps
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1, keepdim=True)
+        return torch.tanh(u), log_prob
+
+
+class DoubleQ(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.q2 = mlp(obs_dim + act_dim, hidden, depth, 1)
+        self.apply(orthogonal_init)
+
+    def forward(self, obs, act):
+        x = torch.cat([obs, act], dim=-1)
+        return self.q1(x), self.q2(x)
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One gradient step of `opt` on `loss`."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
+# -------- SAC ---------------------------------------------------------------------------------------------------------
+class SAC(Stateful):
+    STATE = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt", "log_alpha")
+
+    def __init__(self, obs_dim: int, act_dim: int, args: Args, device: torch.device):
+        self.args, self.device = args, device
+        self.dims = (obs_dim, act_dim, args.hidden_dim, args.hidden_depth)
+        self.actor = Actor(*self.dims).to(device)
+        self.reset_critic()
+        self.log_alpha = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = adam(self.actor.parameters(), args.actor_lr)
+        self.alpha_opt = adam([self.log_alpha], args.alpha_lr)
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+    def reset_critic(self) -> None:
+        """New critic, target critic (a copy) and critic optimiser; the actor and alpha are kept (BPref)."""
+        self.critic = DoubleQ(*self.dims).to(self.device)
+        self.critic_target = DoubleQ(*self.dims).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic_opt = adam(self.critic.parameters(), self.args.critic_lr)
+
+    def networks(self) -> dict:
+        """What model_final.pt keeps of the agent: the networks and the temperature, no optimiser."""
+        nets = dict(actor=self.actor, critic=self.critic, critic_target=self.critic_target)
+        return dict({k: v.state_dict() for k, v in nets.items()}, log_alpha=self.log_alpha.detach().cpu())
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        x = to_device(obs, self.device).unsqueeze(0)  # batch 1: fp32 always, autocast only costs here
+        return self.policy(x, deterministic)[0].cpu().numpy()
+
+    def policy(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """The action of each row: tanh(mu(s)), or a sample of pi(.|s); clamped to [-1, 1]."""
+        a = torch.tanh(self.actor(obs)[0]) if deterministic else self.actor.sample(obs)[0]
+        return a.clamp(-1, 1)
+
+    @torch.no_grad()
+    def target_value(self, reward, next_obs, not_done):
+        """y = r + discount * not_done * (min(Q1', Q2')(s', a') - alpha * log pi(a'|s')), a' ~ pi(.|s')."""
+        with self.autocast:
+            next_act, next_logp = self.actor.sample(next_obs)
+            tq1, tq2 = self.critic_target(next_obs, next_act)
+        v = torch.min(tq1, tq2) - self.log_alpha.exp() * next_logp
+        return reward + self.args.discount * not_done * v
+
+    def critic_loss(self, obs, act, reward, next_obs, not_done) -> torch.Tensor:
+        """Both heads' squared error to the target y."""
+        target = self.target_value(reward, next_obs, not_done)
+        with self.autocast:
+            q1, q2 = self.critic(obs, act)
+        return F.mse_loss(q1, target) + F.mse_loss(q2, target)
+
+    def actor_loss(self, obs) -> tuple:
+        """mean(alpha * log pi(a|s) - min(Q1, Q2)(s, a)), a ~ pi(.|s) reparameterised; also log pi and alpha."""
+        with self.autocast:
+            new_act, logp = self.actor.sample(obs)
+            pq1, pq2 = self.critic(obs, new_act)
+        alpha = self.log_alpha.exp().detach()
+        return (alpha * logp - torch.min(pq1, pq2)).mean(), logp, alpha
+
+    def update(self, obs, act, reward, next_obs, not_done, update_target: bool) -> dict:
+        """One critic step, one actor step, one temperature step; returns 0-d tensors to log."""
+        critic_loss = self.critic_loss(obs, act, reward, next_obs, not_done)
+        optimise(self.critic_opt, critic_loss)
+        self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not the critic's weight gradients
+        actor_loss, logp, alpha = self.actor_loss(obs)
+        optimise(self.actor_opt, actor_loss)
+        self.critic.requires_grad_(True)
+        alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
+        optimise(self.alpha_opt, alpha_loss)
+        if update_target:
+            with torch.no_grad():
+                torch._foreach_lerp_(
+                    list(self.critic_target.parameters()), list(self.critic.parameters()), self.args.critic_tau
+                )
+        out = dict(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach())
+        return dict(out, alpha_value=alpha, actor_entropy=-logp.detach().mean(), batch_reward=reward.mean())
+
+
+class ReplayBuffer(Stateful):
+    """Transitions as tensors on the training device; `size` valid entries, written at `idx` (a ring). A checkpoint
+    holds next_obs only where it is not the next slot's obs (at episode ends)."""
+
+    STATE, ROWS, SHIFTED = ("idx", "size"), ("obs", "act", "reward", "not_done"), dict(next_obs="obs")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.capacity, self.device = capacity, device
+        self.idx, self.size = 0, 0  # where the next transition goes, how many are stored
+        self.obs = torch.zeros((capacity, obs_dim), device=device)
+        self.next_obs = torch.zeros((capacity, obs_dim), device=device)
+        self.act = torch.zeros((capacity, act_dim), device=device)
+        self.reward = torch.zeros((capacity, 1), device=device)
+        self.not_done = torch.ones((capacity, 1), device=device)  # DMC: time limits only, always bootstrapped
+
+    def add(self, obs, act, reward, next_obs, not_done: float) -> None:
+        """One transition; reward a float or a device tensor (r_hat: written on the device, never read back)."""
+        i, o, a = self.idx, self.obs.shape[1], self.act.shape[1]
+        row = to_device(np.concatenate([obs, act, next_obs]), self.device)  # one upload per step
+        self.obs[i], self.act[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a :]
+        self.reward[i], self.not_done[i] = reward, not_done
+        self.idx, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int, rng: np.random.Generator):
+        """Uniform with replacement over every stored transition."""
+        i = to_device(rng.integers(0, self.size, size=batch), self.device)
+        return self.obs[i], self.act[i], self.reward[i], self.next_obs[i], self.not_done[i]
+
+    @torch.inference_mode()
+    def relabel(self, reward_model: nn.Module, chunk: int = RELABEL_CHUNK) -> None:
+        """Overwrites the reward of every stored transition (also after the buffer wrapped) with r_hat(s, a)."""
+        for s in range(0, self.size, chunk):
+            e = min(s + chunk, self.size)
+            self.reward[s:e] = reward_model.predict(torch.cat([self.obs[s:e], self.act[s:e]], dim=-1)).unsqueeze(-1)
+
+
+# -------- Unsupervised pre-training: k-NN state-entropy reward --------------------------------------------------------
+def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = KNN_CHUNK) -> torch.Tensor:
+    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0)."""
+    best = None
+    for s in range(0, len(ref), chunk):
+        d = torch.cdist(x, ref[s : s + chunk])
+        d = d if best is None else torch.cat([best, d], dim=1)
+        best = d.topk(min(k + 1, d.shape[1]), dim=1, largest=False).values
+    return best[:, k]
+
+
+class RunningStd(Stateful):
+    """Running mean / variance of the intrinsic reward. With bpref_quirks the mean update is BPref's
+    (mean + delta + B/n instead of mean + delta * B/n: BPref utils.py:211-247, TorchRunningMeanStd) and the batch
+    variance is unbiased."""
+
+    STATE = ("mean", "var", "count")
+
+    def __init__(self, device: torch.device, bpref_quirks: bool):
+        self.quirks = bpref_quirks
+        self.mean = torch.zeros((), device=device)
+        self.var = torch.ones((), device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        b = x.numel()
+        b_mean, b_var = x.mean(), x.var(unbiased=self.quirks)
+        delta, n = b_mean - self.mean, self.count + b
+        self.mean = self.mean + delta + b / n if self.quirks else self.mean + delta * b / n
+        self.var = (self.var * self.count + b_var * b + delta.pow(2) * self.count * b / n) / n
+        self.count = n
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.var.sqrt()
+
+
+def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: Args, rng, update_target: bool) -> dict:
+    """One SAC update on the intrinsic reward r = d_k(s) / running std, d_k over every stored state."""
+    obs, act, reward, next_obs, not_done = buffer.sample(args.batch_size, rng)
+    with torch.no_grad():
+        dist = knn_distance(obs, buffer.obs[: buffer.size], args.top_k).unsqueeze(-1)
+        stats.update(dist)
+        intrinsic = dist / stats.std
+    metrics = dict(agent.update(obs, act, intrinsic, next_obs, not_done, update_target), batch_reward=reward.mean())
+    for name, x in (("critic_entropy", dist), ("critic_norm_entropy", intrinsic)):  # the raw and normalised rewards
+        metrics.update({name: x.mean(), f"{name}_max": x.max(), f"{name}_min": x.min()})
+    return metrics
+
+
+# -------- Reward model: ensemble of MLPs on (s, a), Bradley-Terry preference predictor over segment returns -----------
+REWARD_HIDDEN, REWARD_DEPTH = 256, 3
+# Member architectures, cycled over the ensemble. The dissertation's listing (fig. 17) leaves its second and third
+# nets without a nonlinearity, which makes them linear models: "diverse" puts the activation between their layers
+# (the corrected reading), "diverse-literal" builds the listing as written.
+ENSEMBLES = {
+    "pebble": ("leaky_relu",),
+    "diverse": ("weight_norm_prelu", "dropout", "deep"),
+    "diverse-literal": ("weight_norm_prelu", "dropout_linear", "deep_linear"),
+}
+
+
+def reward_member(in_dim: int, arch: str, activation: str) -> nn.Sequential:
+    layers, d = [], in_dim
+    for _ in range(REWARD_DEPTH * (3 if arch.startswith("deep") else 1)):
+        if arch == "weight_norm_prelu":
+            layers += [nn.utils.parametrizations.weight_norm(nn.Linear(d, REWARD_HIDDEN)), nn.PReLU()]
+        elif arch.endswith("_linear"):  # the listing as written: no nonlinearity between the layers
+            layers += [nn.Linear(d, REWARD_HIDDEN)] + ([nn.Dropout(DROPOUT)] if arch == "dropout_linear" else [])
+        else:
+            layers += [nn.Linear(d, REWARD_HIDDEN), nn.LeakyReLU()]
+            if arch == "dropout":
+                layers.append(nn.Dropout(DROPOUT))
+        d = REWARD_HIDDEN
+    layers.append(fp32(nn.Linear(d, 1)))  # the output layer and its activation in fp32 under bf16 autocast
+    if arch == "deep_linear":  # ten linear layers and nothing between them: one affine map of (s, a), in fp32
+        layers = [fp32(nn.Sequential(*layers))]
+    out = {"tanh": nn.Tanh, "sig": nn.Sigmoid, "relu": nn.ReLU}[activation]()
+    return nn.Sequential(*layers, out)
+
+
+class RewardEnsemble(nn.Module):
+    def __init__(self, in_dim: int, args: Args, device: torch.device):
+        super().__init__()
+        archs = ENSEMBLES[args.ensemble]
+        self.members = nn.ModuleList(
+            reward_member(in_dim, archs[i % len(archs)], args.activation) for i in range(args.ensemble_size)
+        ).to(device)
+        self.device = device
+        # BPref's reward model never leaves train mode: the listing's dropout net was stochastic when it predicted
+        self.dropout_when_predicting = args.ensemble == "diverse-literal"
+        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+        self.opt = torch.optim.Adam(self.parameters(), lr=args.reward_lr)
+
+    def member_rewards(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-member reward of each (s, a) row: shape (E, *x.shape[:-1])."""
+        with self.autocast:
+            return torch.stack([m(x).squeeze(-1) for m in self.members])
+
+    @torch.inference_mode()
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting."""
+        self.train(self.dropout_when_predicting)
+        return self.member_rewards(x).mean(0)
+
+    @torch.inference_mode()
+    def segment_returns(self, sa: np.ndarray) -> np.ndarray:
+        """Per-member predicted return of each segment: sa (n, H, D) -> (E, n), in chunks of about
+        SEGMENT_CHUNK_ROWS (s, a) rows (faster on CPU than one pass over all rows: docs/speed.md)."""
+        self.train(self.dropout_when_predicting)
+        step = max(1, SEGMENT_CHUNK_ROWS // max(1, sa.shape[1]))
+        chunks = [torch.as_tensor(sa[i : i + step], device=self.device) for i in range(0, max(1, len(sa)), step)]
+        return torch.cat([self.member_rewards(x).sum(-1) for x in chunks], 1).cpu().numpy()
+
+
+def preference_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Bradley-Terry cross-entropy of logits [R_hat(seg1), R_hat(seg2)] (B, 2); label 1 = seg2 preferred,
+    EQUAL = soft target [0.5, 0.5]. Mean over the batch."""
+    p2 = torch.where(labels == EQUAL, 0.5, labels.float())
+    target = torch.stack([1 - p2, p2], dim=-1)
+    return -(target * F.log_softmax(logits, dim=-1)).sum(-1).mean()
+
+
+class PreferenceBuffer(Stateful):
+    """Labelled pairs (capacity = the query budget, which bounds the number of labels)."""
+
+    STATE, ROWS = ("size",), ("seg1", "seg2", "label")
+
+    def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device):
+        self.seg1, self.seg2 = (torch.zeros((capacity, segment, in_dim), device=device) for _ in range(2))
+        self.label = torch.zeros(capacity, dtype=torch.long, device=device)
+        self.size = 0
+
+    def add(self, sa1: np.ndarray, sa2: np.ndarray, labels: np.ndarray) -> None:
+        s, e = self.size, self.size + len(labels)
+        self.seg1[s:e], self.seg2[s:e], self.label[s:e] = (torch.as_tensor(v) for v in (sa1, sa2, labels))
+        self.size = e
+
+
+def train_reward_epoch(model: RewardEnsemble, prefs: PreferenceBuffer, rng) -> float:
+    """One epoch over every stored pair: per-member permutations, member losses summed, one Adam step per
+    minibatch. Returns the mean over members of the training accuracy ('equal' counted as label 0)."""
+    model.train()
+    n = prefs.size
+    perms = [torch.from_numpy(rng.permutation(n)).to(model.device) for _ in model.members]
+    correct = torch.zeros(len(model.members), device=model.device)
+    for s in range(0, n, REWARD_MINIBATCH):
+        loss = 0.0
+        for e, member in enumerate(model.members):
+            idx = perms[e][s : s + REWARD_MINIBATCH]
+            x = torch.cat([prefs.seg1[idx], prefs.seg2[idx]])
+            with model.autocast:
+                r = member(x).sum(dim=(1, 2))
+            logits = torch.stack(r.chunk(2), dim=-1)
+            labels = prefs.label[idx]
+            loss = loss + preference_loss(logits, labels)
+            correct[e] += (logits.argmax(-1) == labels.clamp(min=0)).sum()
+        optimise(model.opt, loss)
+    return (correct / n).mean().item()
+
+
+class QueryPool(Stateful):
+    """The last `max_episodes` complete episodes: inputs concat(s, a) (T, D) and true rewards (T,); with state_dim,
+    also MuJoCo's state at each step (T, state_dim), from which the clips a person labels are rendered."""
+
+    STATE, ROWS = ("slot", "t", "complete"), ("inputs", "rewards", "states")
+
+    def __init__(self, max_episodes: int, episode_length: int, obs_dim: int, act_dim: int, state_dim: int = 0):
+        self.slots = max_episodes + 1  # one more slot for the episode in progress
+        self.inputs = np.zeros((self.slots, episode_length, obs_dim + act_dim), dtype=np.float32)
+        self.rewards = np.zeros((self.slots, episode_length), dtype=np.float32)
+        self.states = np.zeros((self.slots, episode_length, state_dim))
+        self.obs_dim = obs_dim
+        self.slot, self.t, self.complete = 0, 0, 0  # the episode in progress, its next step, complete episodes
+
+    def add(self, obs, act, reward: float, done: bool, state=None) -> None:
+        self.inputs[self.slot, self.t, : self.obs_dim] = obs
+        self.inputs[self.slot, self.t, self.obs_dim :] = act
+        self.rewards[self.slot, self.t] = reward
+        if self.states.shape[2]:
+            self.states[self.slot, self.t] = state
+        self.t += 1
+        if done:
+            if self.t != self.inputs.shape[1]:
+                raise RuntimeError(f"episode ended after {self.t} steps; the query pool needs fixed-length episodes")
+            self.complete = min(self.complete + 1, self.slots - 1)
+            self.slot, self.t = (self.slot + 1) % self.slots, 0
+
+    def rows_in_use(self) -> int:
+        """The slots written so far (they fill in order until the ring wraps)."""
+        return min(self.complete + 1, self.slots)
+
+    def segments(self, episodes: np.ndarray, steps: np.ndarray) -> tuple:
+        """Inputs (n, H, D), true rewards (n, H) and (episode, first step) (n, 2) of the segments at those episode
+        slots (n,) and steps (n, H)."""
+        e = episodes[:, None]
+        return self.inputs[e, steps], self.rewards[e, steps], np.stack([episodes, steps[:, 0]], 1)
+
+    def episodes(self) -> np.ndarray:
+        """Slot indices of the complete episodes, oldest first."""
+        return (self.slot - self.complete + np.arange(self.complete)) % self.slots
+
+
+class Queries(NamedTuple):
+    sa1: np.ndarray  # (n, H, D) segment 1: concat(s, a) per step
+    sa2: np.ndarray
+    r1: np.ndarray  # (n, H) true rewards, seen by the teacher only
+    r2: np.ndarray
+    at1: np.ndarray  # (n, 2) where segment 1 is in the pool: episode slot, first step (to render it)
+    at2: np.ndarray
+
+
+def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
+    """n pairs of segments, episodes and start offsets uniform with replacement (BPref's draw order:
+    episodes of segment 2, of segment 1, offsets of segment 2, of segment 1). With bpref_quirks a segment
+    never contains an episode's last step (offsets in [0, T - H)); else offsets are in [0, T - H]."""
+    episodes, horizon = pool.episodes(), pool.inputs.shape[1]
+    ep2, ep1 = (episodes[rng.integers(0, len(episodes), size=n)] for _ in range(2))
+    high = horizon - args.segment + (0 if args.bpref_quirks else 1)
+    t2, t1 = (rng.integers(0, high, size=n)[:, None] + np.arange(args.segment) for _ in range(2))
+    (sa1, r1, at1), (sa2, r2, at2) = (pool.segments(ep, t) for ep, t in ((ep1, t1), (ep2, t2)))
+    return Queries(sa1, sa2, r1, r2, at1, at2)
+
+
+# ==================================== VARIANT: QUERY SELECTION: begin ====================================
+def validate_selection(args: Args) -> None:
+    """QPA's flags; the crops need segments of more than CROP_CUT[1] steps."""
+    if args.max_reward_buffer_size < 1 or args.reward_update_iters < 1 or args.data_aug_ratio < 0:
+        raise ValueError("--max-reward-buffer-size and --reward-update-iters must be >= 1, --data-aug-ratio >= 0")
+    if not 0 <= args.her_ratio <= 1:
+        raise ValueError(f"--her-ratio must be in [0, 1], got {args.her_ratio}")
+    if args.data_aug_ratio and args.segment <= CROP_CUT[1]:
+        raise ValueError(f"--segment must be above {CROP_CUT[1]} for the crops of --data-aug-ratio, got {args.segment}")
+
+
+def select_queries(pool: QueryPool, model: RewardEnsemble, prefs: PreferenceBuffer, n: int, args: Args, rng) -> Queries:
+    """Uniform sampling over the policy-aligned pool (train_QPA.py: uniform_sampling, explore false)."""
+    return sample_uniform(pool, n, args, rng)
+
+
+# ==================================== VARIANT: QUERY SELECTION: end ======================================
+
+
+# ==================================== VARIANT: REWARD LEARNING: begin ====================================
+CROP_CUT = (5, 15)  # reward_model.py get_cropping_mask: a sub-snippet is S - 15 to S - 5 steps of an S-step segment
+QPA_STOP_ACCURACY = 0.98  # reward_model.py train_reward_iter: training stops once the running accuracy reaches it
+
+
+def reward_data(env: DMCEnv, buffer: ReplayBuffer, size: int, renders: bool, args: Args, device) -> tuple:
+    """The policy-aligned query pool (the last max_reward_buffer_size complete episodes: reward_model.py max_size;
+    with `renders` also MuJoCo's states, for the clips a person labels) and the buffer of `size` labelled pairs."""
+    pool = QueryPool(
+        args.max_reward_buffer_size, env.episode_length, env.obs_dim, env.act_dim, env.state_dim if renders else 0
+    )
+    prefs = PreferenceBuffer(size, args.segment, env.obs_dim + env.act_dim, device)
+    return pool, prefs
+
+
+def crop_masks(b: int, horizon: int, copies: int, rng, device) -> tuple:
+    """Temporal augmentation's masks of b pairs: for each of `copies` copies, one sub-snippet length per pair,
+    uniform in [horizon - 15, horizon - 5], and a start per segment, uniform in [0, horizon - length]. Two 0/1
+    masks (copies * b, horizon), copy after copy (reward_model.py get_cropping_mask's draw order)."""
+    t = torch.arange(horizon, device=device)
+    masks = ([], [])
+    for _ in range(copies):
+        length = rng.integers(horizon - CROP_CUT[1], horizon - CROP_CUT[0] + 1, size=b)
+        end = torch.as_tensor(length, device=device)[:, None]
+        for mask in masks:
+            start = torch.as_tensor(rng.integers(0, horizon + 1 - length), device=device)[:, None]
+            mask.append(((t >= start) & (t < start + end)).float())
+    return torch.cat(masks[0]), torch.cat(masks[1])
+
+
+def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
+    """QPA's reward training (reward_model.py train_reward_iter): ceil(reward_update_iters * labels / 128) minibatch
+    steps, each member through its own permutation of the labelled pairs (a new one after the last, partial,
+    minibatch); with data_aug_ratio each minibatch holds that many cropped copies of every pair (crop_masks), each
+    member its own crops; a member's logits are its summed rewards over the crops. Stops once the session's running
+    accuracy, mean over members, reaches QPA_STOP_ACCURACY. Returns (accuracy, epochs begun)."""
+    n, copies = prefs.size, args.data_aug_ratio
+    if n == 0:
+        return float("nan"), 0
+    model.train()
+    steps = math.ceil(args.reward_update_iters * n / REWARD_MINIBATCH)
+
+    def permutations():
+        return [torch.from_numpy(rng.permutation(n)).to(model.device) for _ in model.members]
+
+    perms, start, seen, done = permutations(), 0, 0, 0
+    correct = torch.zeros(len(model.members), device=model.device)
+    while done < steps:
+        end, loss = min(start + REWARD_MINIBATCH, n), 0.0
+        for e, member in enumerate(model.members):
+            idx = perms[e][start:end]
+            with model.autocast:
+                r1, r2 = member(torch.cat([prefs.seg1[idx], prefs.seg2[idx]])).squeeze(-1).float().chunk(2)
+            labels = prefs.label[idx]
+            if copies:
+                m1, m2 = crop_masks(len(idx), r1.shape[1], copies, rng, model.device)
+                r1, r2, labels = (
+                    (r1.repeat(copies, 1) * m1).sum(1),
+                    (r2.repeat(copies, 1) * m2).sum(1),
+                    labels.repeat(copies),
+                )
+            else:
+                r1, r2 = r1.sum(1), r2.sum(1)
+            logits = torch.stack([r1, r2], dim=-1)
+            loss = loss + preference_loss(logits, labels)
+            correct[e] += (logits.argmax(-1) == labels.clamp(min=0)).sum()
+        optimise(model.opt, loss)
+        seen, done, start = seen + len(labels), done + 1, end
+        if end == n:
+            perms, start = permutations(), 0
+        if (correct / seen).mean().item() >= QPA_STOP_ACCURACY:
+            break
+    return (correct / seen).mean().item(), math.ceil(done / math.ceil(n / REWARD_MINIBATCH))
+
+
+def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, labeller, args: Args, rng) -> dict:
+    """Selects the session's n queries (the first session uniformly, BPref), has them labelled (the simulated teacher,
+    a person or a label store: the labeller) and trains the reward ensemble on every label so far. Returns the
+    session's row of sessions.csv; the loop relabels the buffer."""
+    first = progress.sessions == 0
+    mean_segment_return = np.mean(progress.recent_true_returns) * args.segment / pool.inputs.shape[1]
+    teacher.set_thresholds(mean_segment_return, first, args.bpref_quirks)
+    t0 = time.time()
+    queries = sample_uniform(pool, n, args, rng) if first else select_queries(pool, reward_model, prefs, n, args, rng)
+    t1 = time.time()
+    kept, labels = labeller.label(queries, pool, progress.sessions + 1, progress.step, teacher, rng)
+    prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
+    progress.total_feedback += n
+    progress.labeled_feedback += len(labels)
+    progress.sessions += 1
+    accuracy, epochs = train_reward(reward_model, prefs, args, rng)
+    row = dict(step=progress.step, session=progress.sessions, queries=n, labeled=len(labels), reward_epochs=epochs)
+    row.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
+    row.update(reward_accuracy=accuracy, thres_skip=teacher.thres_skip, thres_equal=teacher.thres_equal)
+    return dict(row, select_time=t1 - t0, train_time=time.time() - t1)
+
+
+# ==================================== VARIANT: REWARD LEARNING: end ======================================
+
+
+# -------- Main loop: PEBBLE's timeline --------------------------------------------------------------------------------
+# ==================================== VARIANT: SAC BATCH: begin ==========================================
+def sac_batch(buffer: ReplayBuffer, model: RewardEnsemble, pool: QueryPool, progress, args: Args, rng, reset: bool):
+    """QPA's hybrid experience replay (agent/sac.py update_onpolicy_sample): while the feedback budget lasts,
+    int(batch_size * (1 - her_ratio)) transitions uniform over the buffer, then int(batch_size * her_ratio) uniform
+    over the last N * T transitions, N the complete episodes in the query pool (at most max_reward_buffer_size)
+    and T their length (replay_buffer.py sample_onpolicy). After the budget, and in the reset updates, the uniform
+    batch (QPA's update and update_after_reset)."""
+    window = min(buffer.size, pool.complete * pool.inputs.shape[1])
+    if reset or progress.total_feedback >= args.max_feedback or window == 0:
+        return buffer.sample(args.batch_size, rng)
+    uniform = buffer.sample(int(args.batch_size * (1 - args.her_ratio)), rng)
+    i = to_device(
+        (buffer.idx - window + rng.integers(0, window, size=int(args.batch_size * args.her_ratio))) % buffer.capacity,
+        buffer.device,
+    )
+    recent = buffer.obs[i], buffer.act[i], buffer.reward[i], buffer.next_obs[i], buffer.not_done[i]
+    return tuple(torch.cat(parts) for parts in zip(uniform, recent))
+
+
+# ==================================== VARIANT: SAC BATCH: end ============================================
+
+
+def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
+    """Mean and std of the true return of `episodes` episodes of the deterministic policy tanh(mu); with `video`
+    the first episode's frames (else None)."""
+    returns, frames = [], [] if video else None
+    for episode in range(episodes):
+        obs, done, total = env.reset(), False, 0.0
+        while not done:
+            if video and episode == 0:
+                frames.append(env.render())  # rendering reads the state only: the returns are the same
+            obs, reward, done = env.step(agent.act(obs, deterministic=True))
+            total += reward
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns)), None if frames is None else np.stack(frames)
+
+
+def main(args: Args) -> dict:
+    args = resolve(args)
+    run = Run(args, __file__, validate_selection)  # every flag is checked (one-line errors) before anything runs
+    if run.finished:
+        return run.summary
+    env = run.env
+    rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    schedule = session_schedule(args)  # (step, queries) of every feedback session
+    run.open(device, schedule)  # config.json; a resumed run's checkpoint is loaded, a new run's directory made
+
+    eval_env = DMCEnv(args.env, args.seed + EVAL_SEED_OFFSET)  # a separate env: evaluation never perturbs training
+    agent = SAC(env.obs_dim, env.act_dim, args, device)
+    buffer = ReplayBuffer(args.replay_buffer_capacity, env.obs_dim, env.act_dim, device)
+    entropy_stats = RunningStd(device, args.bpref_quirks)  # normalises the k-NN state-entropy reward
+    reward_model = RewardEnsemble(env.obs_dim + env.act_dim, args, device)
+    speed.apply(args, agent, reward_model)  # fast CPU kernels of the reward nets; --compile (common/speed.py)
+    preload = run.preload_labels(env.obs_dim, env.act_dim)  # labelled pairs of earlier runs, or None
+    size = args.max_feedback + (0 if preload is None else len(preload[2]))
+    renders = args.teacher == "human" or args.show_queries  # the pool keeps MuJoCo's states for the clips
+    pool, prefs = reward_data(env, buffer, size, renders, args, device)  # the query pool, the labelled pairs
+    teacher = Teacher.from_args(args)  # the simulated B-Pref teacher (--teacher-*)
+    progress = Progress()  # the loop's counters and the episode in progress
+    metrics = UpdateMetrics(device)  # SAC's losses and entropies of the episode in progress
+    # what a checkpoint saves and a resume restores: each part has state_dict and load_state_dict
+    parts = dict(progress=progress, metrics=metrics, agent=agent, buffer=buffer, entropy_stats=entropy_stats)
+    parts.update(reward_model=reward_model, reward_opt=reward_model.opt, prefs=prefs, pool=pool, teacher=teacher)
+    parts.update(env=env, eval_env=eval_env)
+    if not run.start(parts, rngs) and preload is not None:  # a resumed run continues bit for bit
+        prefs.add(*preload)
+    labeller = run.labeller()  # the teacher, a person on the labelling page, or a label store
+    episode_start = time.time()
+    unsup_end, queries_at = pretrain_end(args), dict(schedule)  # {step: queries} of the feedback sessions
+
+    while progress.step < args.num_train_steps:
+        if progress.done:
+            progress.new_episode(env.reset())
+            episode_start = time.time()
+
+        if progress.step < args.num_seed_steps:
+            action = rngs["actions"].uniform(-1.0, 1.0, size=env.act_dim).astype(np.float32)
+        else:
+            action = agent.act(progress.obs, deterministic=False)
+
+        update_target = progress.step % args.critic_target_update_frequency == 0
+        if args.num_seed_steps < progress.step < unsup_end:
+            # unsupervised pre-training: SAC on the k-NN state-entropy reward
+            metrics.add(pretrain_update(agent, buffer, entropy_stats, args, rngs["replay"], update_target))
+        elif progress.step >= unsup_end:
+            if progress.step in queries_at:
+                # learn the reward from a feedback session: the first one right after pre-training, then one
+                # every num_interact steps until the budget is spent
+                n = queries_at[progress.step]
+                session = feedback_session(
+                    progress, n, pool, reward_model, prefs, teacher, labeller, args, rngs["queries"]
+                )
+                # relabel the replay buffer with the new reward
+                t = time.time()
+                buffer.relabel(reward_model)
+                session["relabel_time"] = time.time() - t
+                session["reward_pearson"], session["reward_spearman"] = reward_correlation(reward_model, pool)
+                run.log_session(session)
+            if progress.step == unsup_end:
+                # reset Q due to unsupervised exploration, then reset_update updates on the learned reward
+                agent.reset_critic()
+                out = None  # the last update's metrics are the step's (none with --reset-update 0)
+                for i in range(args.reset_update):
+                    batch = sac_batch(buffer, reward_model, pool, progress, args, rngs["replay"], reset=True)
+                    out = agent.update(*batch, update_target=i % args.critic_target_update_frequency == 0)
+                metrics.add(out)
+            else:
+                # update the agent: SAC on the learned reward r_hat
+                batch = sac_batch(buffer, reward_model, pool, progress, args, rngs["replay"], reset=False)
+                metrics.add(agent.update(*batch, update_target))
+
+        next_obs, reward, progress.done = env.step(action)
+        sa = to_device(np.concatenate([progress.obs, action]), device)
+        reward_hat = reward_model.predict(sa.unsqueeze(0))[0]  # stays on the device: no host round trip per step
+        progress.episode_reward += reward_hat.double()  # a device tensor, read once per episode (log_episode)
+        progress.true_episode_reward += reward
+        pool.add(progress.obs, action, reward, progress.done, env.previous_state)
+        buffer.add(progress.obs, action, reward_hat, next_obs, 1.0)  # time-limit ends are bootstrapped (BPref)
+        progress.obs = next_obs
+        progress.step += 1
+        progress.episode_step += 1
+        run.tick()
+
+        if progress.done:
+            run.log_episode(metrics.means(), agent.target_entropy, time.time() - episode_start)
+            progress.recent_true_returns = (progress.recent_true_returns + [progress.true_episode_reward])[-10:]
+            if progress.step // args.eval_frequency > (progress.step - progress.episode_step) // args.eval_frequency:
+                run.log_eval(*evaluate(eval_env, agent, args.num_eval_episodes, args.capture_video))
+        run.checkpoint_if_due()  # every checkpoint_every steps; on SIGTERM, SIGINT or SIGUSR1 a checkpoint, then exit
+
+    run.console.close()
+    if progress.last_eval_step != progress.step:
+        # BPref's last evaluation is at num_train_steps - eval_frequency; ours also runs at the end
+        run.log_eval(*evaluate(eval_env, agent, args.num_eval_episodes, args.capture_video))
+    labeller.close()
+    return run.finish(dict(agent.networks(), reward_model=reward_model.state_dict()))
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
