@@ -670,6 +670,16 @@ def crop(r1: torch.Tensor, r2: torch.Tensor, args: Args, rng) -> torch.Tensor:
     return torch.stack(sums, dim=-1)
 
 
+@torch.no_grad()
+def pseudo_labels(v1: torch.Tensor, v2: torch.Tensor, args: Args) -> tuple:
+    """Pseudo-labels of unlabelled pairs from a member's per-step rewards v (b, S): the side its Bradley-Terry
+    prediction over the middle `segment` steps prefers, and whether that prediction's probability reaches
+    threshold_u (reward_model_semi_dataaug.py semi_train_reward; no gradient)."""
+    w = args.dataaug_window
+    confidence, side = torch.stack([v[:, w : v.shape[1] - w].sum(1) for v in (v1, v2)], -1).softmax(-1).max(-1)
+    return side, confidence >= args.threshold_u
+
+
 def train_reward(model: RewardEnsemble, prefs: SemiPreferences, args: Args, rng) -> tuple:
     """SURF's reward training (reward_model_semi_dataaug.py semi_train_reward): ceil(reward_update_iters * labels /
     128) minibatch steps, no early stop. Each member walks its own permutations of the labelled pairs (128 a step)
@@ -682,11 +692,7 @@ def train_reward(model: RewardEnsemble, prefs: SemiPreferences, args: Args, rng)
     if n == 0:
         return float("nan"), 0
     model.train()
-    steps, w, ub = (
-        math.ceil(args.reward_update_iters * n / REWARD_MINIBATCH),
-        args.dataaug_window,
-        REWARD_MINIBATCH * args.mu,
-    )
+    steps, ub = math.ceil(args.reward_update_iters * n / REWARD_MINIBATCH), REWARD_MINIBATCH * args.mu
 
     def permutations(size):
         return [torch.from_numpy(rng.permutation(size)).to(model.device) for _ in model.members]
@@ -706,11 +712,9 @@ def train_reward(model: RewardEnsemble, prefs: SemiPreferences, args: Args, rng)
                 u1, u2 = prefs.unlabeled_pairs(uperms[e][ustart:uend])
                 with model.autocast:
                     v1, v2 = member(torch.cat([u1, u2])).squeeze(-1).float().chunk(2)
-                with torch.no_grad():
-                    whole = torch.stack([v1[:, w : v1.shape[1] - w].sum(1), v2[:, w : v2.shape[1] - w].sum(1)], -1)
-                    confidence, pseudo = whole.softmax(-1).max(-1)
+                pseudo, confident = pseudo_labels(v1, v2, args)
                 unlabeled_loss = F.cross_entropy(crop(v1, v2, args, rng), pseudo, reduction="none")
-                loss = loss + args.lambda_u * (unlabeled_loss * (confidence >= args.threshold_u)).mean()
+                loss = loss + args.lambda_u * (unlabeled_loss * confident).mean()
         optimise(model.opt, loss)
         seen, start, ustart = seen + len(idx), end, uend
         if end == n:

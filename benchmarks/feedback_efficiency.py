@@ -24,7 +24,8 @@ Protocol, the same for every arm and paired by seed:
   - candidates drawn as the scripts draw them, the first session uniform;
   - labels from the B-Pref teacher (oracle by default, any teacher by flag);
   - the reward ensemble trained after each session by the scripts' own train_reward;
-  - the selectors are the scripts' own select_queries: imported, not re-implemented.
+  - each session is the script's own feedback_session (its select_queries, its label buffer, its train_reward):
+    imported, not re-implemented, so the rivals QPA and SURF (--arms qpa surf) run as their scripts do.
 
 After every session it measures, on a fixed held-out set of segment pairs from the pool:
   - preference accuracy against the true returns;
@@ -56,6 +57,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -67,6 +69,7 @@ import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uni
 from common import BF16_SLOW, glibc, native_bf16, speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 from common.files import atomic_write  # noqa: E402
+from common.harness import Progress  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
 from plots.compare import bootstrap_ci  # noqa: E402
 
@@ -89,6 +92,12 @@ ARMS = {
     "minmax_kmeans_diverse": ("minmax_kmeans", dict(cluster_features="first", ensemble="diverse")),
     "minmax_kmeans_literal": ("minmax_kmeans", dict(cluster_features="first", ensemble="diverse-literal")),
 }
+# Today's rivals whose mechanism is about which pairs get labelled or how labels are used (RUNE's is exploration):
+# each runs its own session (feedback_session). Not in the default grid: at their defaults' reward steps (QPA 2000,
+# SURF 1000 per label and 128 pairs) a cell at 1000 labels is hours of CPU (docs/feedback-efficiency.md).
+RIVALS = {"qpa": ("qpa", {}), "surf": ("surf", {})}
+DEFAULT_ARMS = list(ARMS)
+ARMS.update(RIVALS)
 CPU = torch.device("cpu")
 FULL = dict(steps=30000, hidden=256, batch=256, snapshots=6, episodes=5, seed_steps=1000, unsup=2000)
 QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_steps=500, unsup=1000)
@@ -181,12 +190,36 @@ def load_data(env_name: str, data_root: Path, quick: bool) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- protocol
-def fill_pool(module, data: dict):
-    n, horizon = min(100, len(data["inputs"])), data["inputs"].shape[1]
-    pool = module.QueryPool(100, horizon, data["obs_dim"], data["act_dim"])
+def fill_pool(module, data: dict, pool=None):
+    """A query pool (by default the scripts' 100 episodes) holding the pool's last episodes, as after a run."""
+    horizon = data["inputs"].shape[1]
+    pool = pool or module.QueryPool(module.QUERY_POOL_EPISODES, horizon, data["obs_dim"], data["act_dim"])
+    n = min(pool.slots - 1, len(data["inputs"]))
     pool.inputs[:n], pool.rewards[:n] = data["inputs"][-n:], data["rewards"][-n:]
     pool.slot, pool.complete = n, n
     return pool
+
+
+class SeenLabeller:
+    """The scripts' labeller interface with the simulated teacher answering; keeps the queries it was shown."""
+
+    def label(self, queries, pool, session, step, teacher, rng):
+        self.shown = queries
+        return teacher.label(queries.r1, queries.r2, rng)
+
+
+def reward_store(module, data: dict, budget: int, args):
+    """The script's own query pool and label buffer (reward_data: QPA's pool is its last 10 episodes, SURF's buffer
+    reads unlabelled pairs from a replay buffer), filled with the data's episodes as a run would have left them."""
+    inputs, obs_dim = data["inputs"], data["obs_dim"]
+    n, horizon = min(len(inputs), module.QUERY_POOL_EPISODES), inputs.shape[1]
+    buffer = module.ReplayBuffer(n * horizon, obs_dim, data["act_dim"], CPU)  # the episodes in order, step by step
+    rows = torch.as_tensor(inputs[-n:].reshape(n * horizon, -1))
+    buffer.obs[:], buffer.act[:], buffer.size = rows[:, :obs_dim], rows[:, obs_dim:], n * horizon
+    env = SimpleNamespace(episode_length=horizon, obs_dim=obs_dim, act_dim=data["act_dim"], state_dim=0)
+    pool, prefs = module.reward_data(env, buffer, budget, False, args, CPU)
+    pool = fill_pool(module, data, pool)
+    return pool, prefs, n * horizon  # the step at which a run would have these: every stored step done
 
 
 def test_pairs(data: dict, segment: int, n: int = 1000, seed: int = 12345):
@@ -274,49 +307,49 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
     args = module.resolve(module.Args(env=opts.env_name, **{**overrides, **flags}))
     if opts.reward_update:
         args = dataclasses.replace(args, reward_update=opts.reward_update)
+    if opts.reward_update_iters and hasattr(args, "reward_update_iters"):
+        args = dataclasses.replace(args, reward_update_iters=opts.reward_update_iters)
     test = test if test is not None else test_pairs(data, args.segment, opts.test_pairs)
     projection = projection or Projection(pair_features(test))
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    pool = fill_pool(module, data)
+    pool, prefs, step = reward_store(module, data, budget, args)
     dim = data["obs_dim"] + data["act_dim"]
     model = speed.fast_kernels(module.RewardEnsemble(dim, args, CPU))  # as the scripts' main() runs it
-    prefs = module.PreferenceBuffer(budget, args.segment, dim, CPU)
     teacher = Teacher(
         args.teacher_beta, args.teacher_gamma, args.teacher_eps_mistake, args.teacher_eps_skip, args.teacher_eps_equal
     )
-    mean_segment_return = float(data["rewards"].sum(1).mean()) * args.segment / data["inputs"].shape[1]
-    rows, total, labeled = [], 0, 0
-    for session, n in enumerate(sizes):
-        teacher.set_thresholds(mean_segment_return, session == 0, args.bpref_quirks)
-        t = time.perf_counter()
-        if session == 0:
-            queries = module.sample_uniform(pool, n, args, rng)
-        else:
-            queries = module.select_queries(pool, model, prefs, n, args, rng)
-        select_time = time.perf_counter() - t
-        kept, labels = teacher.label(queries.r1, queries.r2, rng)
-        prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
-        total, labeled = total + n, labeled + len(labels)
-        train_acc, epochs = module.train_reward(model, prefs, args, rng)
+    # the session as the script runs it (feedback_session: select, label, store, train), its teacher's thresholds
+    # from the pool's mean episode return
+    progress, labeller = Progress(), SeenLabeller()
+    progress.recent_true_returns, progress.step = [float(data["rewards"].sum(1).mean())], step
+    rows = []
+    for n in sizes:
+        row = module.feedback_session(progress, n, pool, model, prefs, teacher, labeller, args, rng)
+        queries = labeller.shown
         rows.append(
             dict(
-                session=session + 1,
-                labels_used=total,
-                labels_stored=labeled,
-                train_accuracy=train_acc,
-                epochs=epochs,
+                session=progress.sessions,
+                labels_used=progress.total_feedback,
+                labels_stored=progress.labeled_feedback,
+                train_accuracy=row["reward_accuracy"],
+                epochs=row["reward_epochs"],
                 **metrics(model, test),
                 diversity=projection.diversity(pair_features(queries)),
                 return_gap=return_gap(queries),
-                select_time=select_time,
+                select_time=row["select_time"],
             )
         )
     return rows
 
 
 # ---------------------------------------------------------------------------------------------- report
-COLOURS = dict(zip(SELECTORS, ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728")))
+COLOURS = dict(
+    zip(
+        SELECTORS + list(RIVALS),
+        ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728", "#17becf", "#bcbd22"),
+    )
+)
 STYLES = {"pair": "--", "diverse": "-.", "literal": ":"}  # an arm's line: its selector's colour, its flags' dash
 
 
@@ -431,7 +464,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("bench-out/feedback_efficiency"))
     p.add_argument("--data", type=Path, default=ROOT / ".cache" / "feedback_efficiency")
     p.add_argument("--env", nargs="+", default=None, help="envs (default walker_walk quadruped_walk)")
-    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), help="selectors with their flags")
+    p.add_argument(
+        "--arms",
+        nargs="+",
+        default=DEFAULT_ARMS,
+        choices=list(ARMS),
+        help=f"selectors with their flags (default: all but the rivals {', '.join(RIVALS)})",
+    )
     p.add_argument(
         "--reward-batch",
         type=int,
@@ -467,6 +506,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=int,
         default=0,
         help="override the reward-training epochs cap (0: the scripts' 50; --quick: 10)",
+    )
+    p.add_argument(
+        "--reward-update-iters",
+        type=int,
+        default=0,
+        help="override the rivals' reward steps per label (x labels / 128 a session; 0: QPA's 2000, SURF's 1000)",
     )
     p.add_argument("--jobs", type=int, default=2, help="worker processes, one torch thread each")
     p.add_argument("--report", action="store_true", help="only the tables and figure of the cells finished so far")

@@ -1,12 +1,14 @@
-"""Breaks PEBBLE's schedule in pebble_uniform.py on purpose, one mutant at a time, and checks that the
-timeline test (tests/test_timeline.py) fails on every one.
+"""Breaks the code on purpose, one mutant at a time, and checks that a test fails on every one: PEBBLE's schedule
+in pebble_uniform.py against the timeline test (tests/test_timeline.py), and the mechanisms of QPA, SURF and RUNE
+against tests/test_rivals.py.
 
-    python scripts/mutants.py            # all mutants (about 30 s each on 2 CPU cores)
+    python scripts/mutants.py            # all mutants (about 30 s each on 2 CPU cores; a rival's about 5 s)
     python scripts/mutants.py --list     # their names
-    python scripts/mutants.py relabel_first_only eval_stochastic
+    python scripts/mutants.py relabel_first_only eval_stochastic qpa_her_share_swapped
 
-Each mutant is a textual replacement in a copy of the script (the original is never touched); the test
-loads the copy through CLEANPEBBLE_TIMELINE_SCRIPT. Exit status 1 if any mutant survives.
+Each mutant is a textual replacement in a copy of the script (the original is never touched); the test loads the
+copy through CLEANPEBBLE_TIMELINE_SCRIPT (a baseline mutant) or CLEANPEBBLE_RIVALS_DIR (a folder with copies of the
+three rivals, one of them mutated). Exit status 1 if any mutant survives.
 """
 
 import argparse
@@ -28,8 +30,8 @@ MUTANTS = {
     ),
     "target_every_step": (
         "target network updated at every env step after the first session",
-        'metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), update_target))',
-        'metrics.add(agent.update(*buffer.sample(args.batch_size, rngs["replay"]), True))',
+        "metrics.add(agent.update(*batch, update_target))",
+        "metrics.add(agent.update(*batch, True))",
     ),
     "target_odd_steps": (
         "target updates on odd instead of even env steps",
@@ -159,12 +161,140 @@ MUTANTS = {
 }
 
 
-def apply(source: str, name: str) -> str:
-    _, old, new = MUTANTS[name]
+RIVALS = ("pebble_qpa.py", "pebble_surf.py", "pebble_rune.py")
+# name: (what the break does, script, text in it, its replacement, the tests of tests/test_rivals.py that catch it)
+RIVAL_MUTANTS = {
+    "qpa_her_share_swapped": (
+        "QPA's hybrid batch takes her_ratio uniform and the rest recent",
+        "pebble_qpa.py",
+        "uniform = buffer.sample(int(args.batch_size * (1 - args.her_ratio)), rng)",
+        "uniform = buffer.sample(int(args.batch_size * args.her_ratio), rng)",
+        "test_qpa_hybrid",
+    ),
+    "qpa_hybrid_in_reset_updates": (
+        "QPA's reset updates use the hybrid batch",
+        "pebble_qpa.py",
+        "if reset or progress.total_feedback >= args.max_feedback or window == 0:",
+        "if progress.total_feedback >= args.max_feedback or window == 0:",
+        "test_qpa_hybrid",
+    ),
+    "qpa_crops_too_short": (
+        "QPA's sub-snippets are 30 to 45 steps",
+        "pebble_qpa.py",
+        "CROP_CUT = (5, 15)",
+        "CROP_CUT = (5, 20)",
+        "test_qpa_crops",
+    ),
+    "qpa_no_early_stop": (
+        "QPA's reward training never stops at 98%",
+        "pebble_qpa.py",
+        "        if (correct / seen).mean().item() >= QPA_STOP_ACCURACY:\n            break",
+        "        pass",
+        "test_qpa_trains",
+    ),
+    "qpa_steps_not_per_label": (
+        "QPA's step count ignores the number of labels",
+        "pebble_qpa.py",
+        "    steps = math.ceil(args.reward_update_iters * n / REWARD_MINIBATCH)",
+        "    steps = math.ceil(args.reward_update_iters / REWARD_MINIBATCH)",
+        "test_qpa_trains",
+    ),
+    "qpa_pool_of_100": (
+        "QPA's pool keeps PEBBLE's 100 episodes",
+        "pebble_qpa.py",
+        "    pool = QueryPool(\n        args.max_reward_buffer_size,",
+        "    pool = QueryPool(\n        QUERY_POOL_EPISODES,",
+        "test_qpa_pool",
+    ),
+    "rune_unbiased_std": (
+        "RUNE's bonus uses the unbiased std",
+        "pebble_rune.py",
+        "std(0, correction=0)",
+        "std(0)",
+        "test_rune_batch",
+    ),
+    "rune_beta_grows": (
+        "RUNE's beta grows instead of decaying",
+        "pebble_rune.py",
+        "(1 - args.beta_decay) ** step",
+        "(1 + args.beta_decay) ** step",
+        "test_rune_bonus",
+    ),
+    "rune_beta_at_step_0": (
+        "RUNE's bonus weight never decays",
+        "pebble_rune.py",
+        "return obs, act, reward + bonus_weight(args, progress.step) * bonus, next_obs, not_done",
+        "return obs, act, reward + bonus_weight(args, 0) * bonus, next_obs, not_done",
+        "test_rune_batch",
+    ),
+    "surf_pseudo_from_whole_segment": (
+        "SURF's pseudo-labels come from the whole widened segment",
+        "pebble_surf.py",
+        "v[:, w : v.shape[1] - w].sum(1)",
+        "v.sum(1)",
+        "test_surf_pseudo",
+    ),
+    "surf_no_threshold": (
+        "SURF pseudo-labels every unlabelled pair",
+        "pebble_surf.py",
+        "return side, confidence >= args.threshold_u",
+        "return side, confidence >= 0",
+        "test_surf_pseudo",
+    ),
+    "surf_teacher_sees_margins": (
+        "SURF's teacher judges the widened segments",
+        "pebble_surf.py",
+        "kept, labels = labeller.label(shown, pool,",
+        "kept, labels = labeller.label(queries, pool,",
+        "test_surf_session",
+    ),
+    "surf_unlabelled_index_off": (
+        "SURF's unlabelled pairs point at the wrong replay rows",
+        "pebble_surf.py",
+        "starts = [step - pool.t - ((pool.slot - at[:, 0]) % pool.slots) * T + at[:, 1] for at in (q.at1, q.at2)]",
+        "starts = [step - ((pool.slot - at[:, 0]) % pool.slots) * T + at[:, 1] for at in (q.at1, q.at2)]",
+        "test_surf_unlabelled",
+    ),
+    "surf_no_crop_range": (
+        "SURF's crops are always segment steps long",
+        "pebble_surf.py",
+        "length = rng.integers(args.segment - args.crop_range, args.segment + args.crop_range + 1, size=b)",
+        "length = rng.integers(args.segment, args.segment + 1, size=b)",
+        "test_surf_crops",
+    ),
+    "surf_half_the_steps": (
+        "SURF trains half its reward steps",
+        "pebble_surf.py",
+        "    steps, ub = math.ceil(args.reward_update_iters * n / REWARD_MINIBATCH), REWARD_MINIBATCH * args.mu",
+        "    steps, ub = math.ceil(args.reward_update_iters * n / REWARD_MINIBATCH) // 2, REWARD_MINIBATCH * args.mu",
+        "test_surf_trains",
+    ),
+}
+
+
+def replaced(source: str, old: str, new: str, name: str, where: str) -> str:
     count = source.count(old)
     if count != 1:
-        raise SystemExit(f"mutant {name}: its text occurs {count} times in {SCRIPT.name} (expected once); update it")
+        raise SystemExit(f"mutant {name}: its text occurs {count} times in {where} (expected once); update it")
     return source.replace(old, new)
+
+
+def apply(source: str, name: str) -> str:
+    _, old, new = MUTANTS[name]
+    return replaced(source, old, new, name, SCRIPT.name)
+
+
+def job(name: str, tmp: Path) -> tuple:
+    """Writes the mutant's copies under tmp; returns the pytest arguments and environment that test it."""
+    if name in MUTANTS:
+        path = tmp / SCRIPT.name
+        path.write_text(apply(SCRIPT.read_text(), name))
+        return ["tests/test_timeline.py", "-k", "pebble_uniform"], dict(CLEANPEBBLE_TIMELINE_SCRIPT=str(path))
+    _, script, old, new, tests = RIVAL_MUTANTS[name]
+    for rival in RIVALS:
+        source = (ROOT / rival).read_text()
+        (tmp / rival).write_text(replaced(source, old, new, name, rival) if rival == script else source)
+    return ["tests/test_rivals.py", "-k", tests], dict(CLEANPEBBLE_RIVALS_DIR=str(tmp))
 
 
 def main() -> int:
@@ -172,49 +302,38 @@ def main() -> int:
     parser.add_argument("names", nargs="*", help="mutants to run (default: all)")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     opts = parser.parse_args()
+    what = {**{k: v[0] for k, v in MUTANTS.items()}, **{k: v[0] for k, v in RIVAL_MUTANTS.items()}}
     if opts.list:
-        for name, (what, _, _) in MUTANTS.items():
-            print(f"{name:38s} {what}")
+        for name, text in what.items():
+            print(f"{name:38s} {text}")
         return 0
-    names = opts.names or list(MUTANTS)
-    unknown = sorted(set(names) - set(MUTANTS))
+    names = opts.names or list(what)
+    unknown = sorted(set(names) - set(what))
     if unknown:
         parser.error(f"unknown mutants: {', '.join(unknown)} (see --list)")
-    source = SCRIPT.read_text()
-    mutated = {name: apply(source, name) for name in names}  # every text checked before anything runs
-    survivors = []
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / SCRIPT.name
+    with tempfile.TemporaryDirectory() as tmp:  # every text checked before anything runs
         for name in names:
-            path.write_text(mutated[name])
-            env = dict(os.environ, CLEANPEBBLE_TIMELINE_SCRIPT=str(path))
+            job(name, Path(tmp))
+    survivors = []
+    for name in names:
+        with tempfile.TemporaryDirectory() as tmp:
+            tests, env = job(name, Path(tmp))
             proc = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "pytest",
-                    "-q",
-                    "-x",
-                    "-p",
-                    "no:cacheprovider",
-                    "tests/test_timeline.py",
-                    "-k",
-                    "pebble_uniform",
-                ],
+                [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
                 cwd=ROOT,
-                env=env,
+                env=dict(os.environ, **env),
                 capture_output=True,
                 text=True,
             )
-            killed = proc.returncode != 0
-            failed = [line.split(" - ")[0] for line in proc.stdout.splitlines() if line.startswith("FAILED")]
-            print(
-                f"{'killed ' if killed else 'SURVIVED'} {name:38s} {MUTANTS[name][0]}"
-                + (f"  [{', '.join(f.split('::')[-1] for f in failed)}]" if failed else ""),
-                flush=True,
-            )
-            if not killed:
-                survivors.append(name)
+        killed = proc.returncode != 0
+        failed = [line.split(" - ")[0] for line in proc.stdout.splitlines() if line.startswith("FAILED")]
+        print(
+            f"{'killed ' if killed else 'SURVIVED'} {name:38s} {what[name]}"
+            + (f"  [{', '.join(f.split('::')[-1] for f in failed)}]" if failed else ""),
+            flush=True,
+        )
+        if not killed:
+            survivors.append(name)
     print(
         f"{len(names) - len(survivors)} of {len(names)} mutants killed"
         + (f"; survived: {survivors}" if survivors else "")

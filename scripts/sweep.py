@@ -5,9 +5,10 @@
         --seeds 1 2 3 4 5 --time 48:00:00 --gpus 1 > sweep.sbatch && sbatch sweep.sbatch
 
 Variants are named by their script's suffix (uniform, minmax_kmeans, fixed_centroids, extreme_disagreement,
-disagreement, entropy) or sac_true_reward (no feedback: one cell per env and seed, whatever the budgets).
-Flags after `--` go to every run. `list` prints one line per cell: its log file, a tab, its shell command;
-`--skip-done` leaves out cells whose run directory holds DONE. scripts/run_seeds.sh runs these lines.
+disagreement, entropy, kcenter; the rivals qpa, surf, rune) or sac_true_reward (no feedback: one cell per env and
+seed, whatever the budgets). Flags after `--` go to every run. `list` prints one line per cell: its log file, a tab,
+its shell command; `--skip-done` leaves out cells whose run directory holds DONE. scripts/run_seeds.sh runs these
+lines.
 `slurm` writes an sbatch array script with one task per cell (docs/sweeps.md).
 """
 

@@ -31,6 +31,7 @@ SLOW_MODULES = {
     "test_learning",
     "test_learning_benchmark",
     "test_resume",
+    "test_rivals_runs",
     "test_sweep",
     "test_timeline",
     "test_track",

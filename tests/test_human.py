@@ -58,10 +58,10 @@ class Page:
 
 
 class HumanRun(Page):
-    """pebble_uniform.py --teacher human in a subprocess, and a client of its page."""
+    """A script (pebble_uniform.py by default) with --teacher human in a subprocess, and a client of its page."""
 
-    def __init__(self, out: Path, *flags):
-        cmd = [sys.executable, str(ROOT / "pebble_uniform.py"), "--seed", "7", *HUMAN_FLAGS, *flags]
+    def __init__(self, out: Path, *flags, script: str = "pebble_uniform.py"):
+        cmd = [sys.executable, str(ROOT / script), "--seed", "7", *HUMAN_FLAGS, *flags]
         self.proc = subprocess.Popen(
             [*cmd, "--teacher", "human", "--output-dir", str(out)],
             cwd=ROOT,

@@ -17,7 +17,7 @@ VARIANTS = [s for s in SCRIPTS if s != "pebble_uniform.py"]
 
 # the methods that change more than query selection, and the regions each one changes
 CHANGES = {
-    "pebble_qpa.py": {"VARIANT ARGS", "VARIANT: REWARD LEARNING", "VARIANT: SAC BATCH"},
+    "pebble_qpa.py": {"VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: REWARD LEARNING", "VARIANT: SAC BATCH"},
     "pebble_surf.py": {"VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: REWARD LEARNING"},
     "pebble_rune.py": {"VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: SAC BATCH"},
 }
@@ -135,3 +135,13 @@ def test_a_variant_changes_only_the_regions_its_method_needs(script):
             assert same, f"{script} changes {region!r}, which its method leaves as PEBBLE's"
         elif script in CHANGES:
             assert not same, f"{script} is said to change {region!r} but has the baseline's"
+
+
+def test_every_mutant_of_scripts_mutants_py_still_finds_its_text_once(tmp_path):
+    """A refactor that rewrites a mutant's text would silently drop that break from the mutation run."""
+    spec = importlib.util.spec_from_file_location("mutants", ROOT / "scripts" / "mutants.py")
+    mutants = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mutants)
+    for name in [*mutants.MUTANTS, *mutants.RIVAL_MUTANTS]:
+        tests, _ = mutants.job(name, tmp_path)  # raises SystemExit naming the mutant if its text is not there once
+        assert tests[0] in ("tests/test_timeline.py", "tests/test_rivals.py")
