@@ -41,13 +41,13 @@ def stamp(path):
     return st.st_ino, st.st_mtime_ns
 
 
-def interrupt(out, sig, after, once=None):
-    """Starts the run and, once it has (re)written the file `once` (by default train.csv, which a run opens, and a
-    resumed run rewrites, just before it catches stop signals: a loaded machine takes seconds to import), waits
-    `after` seconds and sends `sig`; returns the exit status and stderr."""
+def interrupt(out, sig, after, once=None, cmd=None):
+    """Starts the run (`cmd`, by default the baseline's `command`) and, once it has (re)written the file `once` (by
+    default train.csv, which a run opens, and a resumed run rewrites, just before it catches stop signals: a loaded
+    machine takes seconds to import), waits `after` seconds and sends `sig`; returns the exit status and stderr."""
     once = once or out.joinpath(*RUN, "train.csv")
     before = stamp(once)
-    proc = subprocess.Popen(command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd or command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while stamp(once) == before and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)

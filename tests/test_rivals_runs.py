@@ -4,14 +4,13 @@ uninterrupted one, and a person labels every session over the labelling page (SU
 import signal
 import subprocess
 import sys
-import time
 
 import imageio_ffmpeg
 import pytest
 
 from conftest import ROOT, SMALL, argv, read_csv
 from test_human import HumanRun
-from test_resume import assert_same_run, stamp
+from test_resume import assert_same_run, interrupt
 
 # per script, what keeps its reward training small here (the mechanisms are all on)
 RIVALS = {
@@ -32,20 +31,8 @@ def run_dir(script: str, out):
 
 
 def stopped(script: str, out, sig, after: float) -> tuple:
-    """Starts the run and, once it has (re)written train.csv (it catches stop signals right after), waits `after`
-    seconds and sends `sig`; returns the exit status and stderr."""
-    csv, t0 = run_dir(script, out) / "train.csv", None
-    before = stamp(csv)
-    proc = subprocess.Popen(
-        command(script, out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    )
-    t0 = time.time()
-    while stamp(csv) == before and proc.poll() is None and time.time() < t0 + 300:
-        time.sleep(0.02)
-    time.sleep(after)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=600)
-    return proc.returncode, err
+    """test_resume.interrupt for a rival: `sig` `after` seconds once the run has (re)opened its train.csv."""
+    return interrupt(out, sig, after, once=run_dir(script, out) / "train.csv", cmd=command(script, out))
 
 
 @pytest.mark.parametrize("script", list(RIVALS))
