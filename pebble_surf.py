@@ -623,6 +623,7 @@ class SemiPreferences(PreferenceBuffer):
         super().__init__(capacity, segment, in_dim, device)
         self.buffer, self.horizon = buffer, segment
         self.unlabeled = np.zeros((0, 2), dtype=np.int64)  # (pairs, 2): the first steps of segment 1 and 2
+        self.on_device = None  # a copy of unlabeled on the buffer's device (it only grows: its length says if stale)
 
     def add_unlabeled(self, q: Queries, pool: QueryPool, step: int) -> None:
         """Keeps the pairs q drew from the pool (slot, first step) as replay-buffer indices: at `step`, the episode
@@ -634,7 +635,9 @@ class SemiPreferences(PreferenceBuffer):
     def unlabeled_pairs(self, rows: torch.Tensor) -> tuple:
         """The two segments (b, horizon, D) of the unlabelled pairs `rows`, read from the replay buffer."""
         t = torch.arange(self.horizon, device=self.buffer.device)
-        starts = torch.as_tensor(self.unlabeled, device=self.buffer.device)[rows]
+        if self.on_device is None or len(self.on_device) != len(self.unlabeled):
+            self.on_device = torch.as_tensor(self.unlabeled, device=self.buffer.device)
+        starts = self.on_device[rows]
         b = self.buffer
         return tuple(
             torch.cat([b.obs[i], b.act[i]], -1) for i in ((starts[:, k, None] + t) % b.capacity for k in (0, 1))
