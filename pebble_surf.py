@@ -621,7 +621,7 @@ class SemiPreferences(PreferenceBuffer):
 
     def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device, buffer: ReplayBuffer):
         super().__init__(capacity, segment, in_dim, device)
-        self.buffer, self.horizon = buffer, segment
+        self.buffer = buffer
         self.unlabeled = np.zeros((0, 2), dtype=np.int64)  # (pairs, 2): the first steps of segment 1 and 2
         self.on_device = None  # a copy of unlabeled on the buffer's device (it only grows: its length says if stale)
 
@@ -633,8 +633,8 @@ class SemiPreferences(PreferenceBuffer):
         self.unlabeled = np.concatenate([self.unlabeled, np.stack(starts, 1)])
 
     def unlabeled_pairs(self, rows: torch.Tensor) -> tuple:
-        """The two segments (b, horizon, D) of the unlabelled pairs `rows`, read from the replay buffer."""
-        t = torch.arange(self.horizon, device=self.buffer.device)
+        """The two segments (b, S, D) of the unlabelled pairs `rows`, read from the replay buffer (S: seg1's)."""
+        t = torch.arange(self.seg1.shape[1], device=self.buffer.device)
         if self.on_device is None or len(self.on_device) != len(self.unlabeled):
             self.on_device = torch.as_tensor(self.unlabeled, device=self.buffer.device)
         starts = self.on_device[rows]
