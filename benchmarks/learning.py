@@ -38,33 +38,72 @@ ONE_THREAD = dict(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
 class Arm(NamedTuple):
-    """One line of the figure: a sweep cell's variant plus extra flags (a tag keeps its run directory apart)."""
+    """One line of the figure: a sweep cell's variant at a fraction of the preset's budget, plus extra flags (a tag
+    keeps a run directory apart when the flags change what the variant computes)."""
 
     variant: str
     extra: tuple = ()
+    budget_fraction: float = 1.0
 
 
-def resolved(opts):
-    """The baseline's resolved flags at the benchmark's env and preset (budget, run length)."""
+# The arms by name; any other name in sweep.KNOWN is that variant as it is.
+ARMS = {
+    "minmax_kmeans_half": Arm("minmax_kmeans", budget_fraction=0.5),  # claim (b): half the labels
+    # SURF's 1000 reward iterations per session cost 5-8 h of a run at --preset small (docs/rivals.md)
+    "surf": Arm("surf", ("--reward-update-iters", "100", "--tag", "iters100")),
+    "uniform_bf16": Arm("uniform", ("--precision", "bf16", "--tag", "bf16")),
+}
+# The default grid: per task, its arms and seeds (docs/learning.md). Seed by seed, the tasks interleaved.
+GRID = {
+    "walker_walk": (
+        ["uniform", "minmax_kmeans", "minmax_kmeans_half", "sac_true_reward", "disagreement", "qpa", "rune", "surf"],
+        list(range(1, 11)),
+    ),
+    "cheetah_run": (["uniform", "minmax_kmeans", "sac_true_reward", "surf"], list(range(1, 6))),
+}
+
+
+def arm(name: str) -> Arm:
+    return ARMS.get(name, Arm(name))
+
+
+def resolved(env: str, preset: str):
+    """The baseline's resolved flags at an env and preset (budget, run length)."""
     import pebble_uniform
 
-    return pebble_uniform.resolve(pebble_uniform.Args(env=opts.env, preset=opts.preset))
+    return pebble_uniform.resolve(pebble_uniform.Args(env=env, preset=preset))
+
+
+class Planned(NamedTuple):
+    cell: sweep.Cell
+    name: str  # the arm's name: its line in the tables
+    command: list
+    run_dir: Path
+    log: Path
+
+
+def tasks(opts) -> dict:
+    """{env: (arm names, seeds)}: the default grid, or the one task of --env with --arms and --seeds."""
+    if opts.env is None:
+        return {env: (opts.arms or arms, opts.seeds or seeds) for env, (arms, seeds) in GRID.items()}
+    arms, seeds = GRID.get(opts.env, GRID["walker_walk"])
+    return {opts.env: (opts.arms or arms, opts.seeds or seeds)}
 
 
 def planned(opts) -> list:
-    """(cell, name, command, run directory, log file) of every run; the name is the run's variant directory."""
+    """Every run of the plan, seed by seed (a cut-short benchmark stays balanced), the tasks interleaved."""
     base = ["--preset", opts.preset, "--num-threads", "1", "--progress-every", "120", *opts.flags]
-    arms = [Arm(v) for v in opts.variants] + (
-        [Arm("uniform", ("--precision", "bf16", "--tag", "bf16"))] if opts.bf16 else []
-    )
-    budget, out = resolved(opts).max_feedback, []
-    for arm in arms:
-        for cell in sweep.cells([opts.env], [arm.variant], [budget], opts.seeds):
-            extra = base + list(arm.extra)
-            run_dir = sweep.run_dir(cell, opts.output_dir, extra)
-            log = Path(opts.output_dir) / "logs" / f"{run_dir.parts[-3]}_seed{cell.seed}.log"
-            out.append((cell, run_dir.parts[-3], sweep.command(cell, opts.output_dir, extra), run_dir, log))
-    return sorted(out, key=lambda r: opts.seeds.index(r[0].seed))  # seed by seed: a cut-short benchmark stays balanced
+    out = []
+    for env, (names, seeds) in tasks(opts).items():
+        budget = resolved(env, opts.preset).max_feedback
+        for name in names:
+            a = arm(name)
+            for cell in sweep.cells([env], [a.variant], [round(budget * a.budget_fraction)], seeds):
+                extra = base + list(a.extra)
+                run_dir = sweep.run_dir(cell, opts.output_dir, extra)
+                log = Path(opts.output_dir) / "logs" / f"{env}_{name}_seed{cell.seed}.log"
+                out.append(Planned(cell, name, sweep.command(cell, opts.output_dir, extra), run_dir, log))
+    return sorted(out, key=lambda r: r.cell.seed)  # stable: within a seed, the tasks and arms keep their order
 
 
 def run_one(command: list, log: Path) -> int:
@@ -154,16 +193,12 @@ def table(runs: list, steps: list, random_returns: list, wall: float, commands: 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="walker_walk")
+    p.add_argument("--env", default=None, help="one task (default: the grid's tasks, walker_walk and cheetah_run)")
     p.add_argument("--preset", default="small", choices=["small", "paper"])
-    p.add_argument("--variants", nargs="+", default=["sac_true_reward", "uniform", "disagreement", "minmax_kmeans"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     p.add_argument(
-        "--bf16",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="also run pebble_uniform in bf16 on the same seeds",
+        "--arms", "--variants", nargs="+", default=None, help=f"arms (default: the grid's); named: {sorted(ARMS)}"
     )
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the grid's (10 walker, 5 cheetah)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel runs, 1 thread each")
     p.add_argument("--output-dir", default="runs/learning")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "learning")
@@ -178,27 +213,27 @@ def parse_args(argv=None) -> argparse.Namespace:
     opts = p.parse_args(argv)
     if opts.workers < 1:
         p.error("--workers must be >= 1")
-    unknown = sorted(set(opts.variants) - sweep.KNOWN)
+    unknown = sorted({arm(a).variant for a in opts.arms or []} - sweep.KNOWN)
     if unknown:
-        p.error(f"unknown variants {unknown} (known: {sorted(sweep.KNOWN)})")
+        p.error(f"unknown arms {unknown} (known: {sorted(sweep.KNOWN | set(ARMS))})")
     return opts
 
 
 def main(argv=None) -> int:
     opts = parse_args(argv)
     runs = planned(opts)
-    todo = [r for r in runs if not (r[3] / DONE).exists()]
+    todo = [r for r in runs if not (r.run_dir / DONE).exists()]
     invocation = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
     print(f"{len(runs)} runs, {len(runs) - len(todo)} already finished, {len(todo)} to run in {opts.workers} workers")
     if opts.dry_run:
-        for _, _, command, _, log in todo:
-            print(f"{log}\t{shlex.join(command)}")
+        for r in todo:
+            print(f"{r.log}\t{shlex.join(r.command)}")
         return 0
     start = time.time()
     if not opts.report:
         with ThreadPoolExecutor(opts.workers) as pool:
-            codes = list(pool.map(lambda r: run_one(r[2], r[4]), todo))
-        failed = [(r[4], c) for r, c in zip(todo, codes) if c != 0]
+            codes = list(pool.map(lambda r: run_one(r.command, r.log), todo))
+        failed = [(r.log, c) for r, c in zip(todo, codes) if c != 0]
         for log, code in failed:
             print(f"failed (exit {code}): see {log}", file=sys.stderr)
         if failed:
@@ -210,21 +245,28 @@ def main(argv=None) -> int:
         print("no finished run to report", file=sys.stderr)
         return 1
     opts.out.mkdir(parents=True, exist_ok=True)
-    args = resolved(opts)
-    random_returns = random_policy_returns(opts.env, opts.seeds, opts.random_episodes)
-    reference = opts.out / "random_policy.csv"
+    for env, (_, seeds) in tasks(opts).items():
+        done = [r for r in finished if r.cell.env == env]
+        if done:
+            report_task(opts, env, seeds, done, [r for r in todo if r.cell.env == env], wall, invocation)
+    return 0
+
+
+def report_task(opts, env, seeds, finished, todo, wall, invocation):
+    args = resolved(env, opts.preset)
+    random_returns = random_policy_returns(env, seeds, opts.random_episodes)
+    reference = opts.out / f"{env}_random_policy.csv"
     with open(reference, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["env", "label", "step", "return"])
         mean = sum(random_returns) / len(random_returns)
-        w.writerows([[opts.env, "random policy", 0, mean], [opts.env, "random policy", args.num_train_steps, mean]])
-    dirs = [str(r[3]) for r in finished]
+        w.writerows([[env, "random policy", 0, mean], [env, "random policy", args.num_train_steps, mean]])
     compare = [
         sys.executable,
         str(ROOT / "plots" / "compare.py"),
-        *dirs,
+        *[str(r.run_dir) for r in finished],
         "--out",
-        str(opts.out),
+        str(opts.out / env),
         "--per-seed",
         "--band",
         "ci95",
@@ -235,10 +277,9 @@ def main(argv=None) -> int:
     ]
     subprocess.run(compare, cwd=ROOT, check=True)
     steps = [args.num_train_steps // 2, args.num_train_steps]
-    missing = [f"{r[1]} seed {r[0].seed}" for r in todo]
-    (opts.out / "summary.md").write_text(table(finished, steps, random_returns, wall, invocation, missing))
-    print(f"wrote {opts.out / 'summary.md'} and the figures in {opts.out}")
-    return 0
+    missing = [f"{r.name} seed {r.cell.seed}" for r in todo]
+    (opts.out / f"{env}_summary.md").write_text(table(finished, steps, random_returns, wall, invocation, missing))
+    print(f"wrote {opts.out / f'{env}_summary.md'} and the figures in {opts.out / env}")
 
 
 if __name__ == "__main__":

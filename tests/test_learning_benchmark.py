@@ -15,25 +15,32 @@ def parse(*argv):
     return learning.parse_args(list(argv))
 
 
-def test_the_default_plan_is_four_scripts_and_bf16_uniform_on_three_seeds_seed_by_seed():
+def test_the_default_plan_is_the_grid_seed_by_seed_with_the_tasks_interleaved():
     runs = learning.planned(parse())
-    assert len(runs) == 15
-    assert [r[0].seed for r in runs] == [1] * 5 + [2] * 5 + [3] * 5
-    names = [r[1] for r in runs[:5]]
-    assert names == [
-        "sac_true_reward",
-        "pebble_uniform",
-        "pebble_disagreement",
-        "pebble_minmax_kmeans",
-        "pebble_uniform_bf16",
-    ]
-    for cell, arm, command, run_dir, _ in runs:
+    walker, cheetah = learning.GRID["walker_walk"][0], learning.GRID["cheetah_run"][0]
+    assert len(runs) == 10 * len(walker) + 5 * len(cheetah)
+    seeds = [r.cell.seed for r in runs]
+    assert seeds == sorted(seeds) and seeds.count(1) == len(walker) + len(cheetah) and seeds.count(6) == len(walker)
+    first = [(r.cell.env, r.name) for r in runs if r.cell.seed == 1]
+    assert first == [("walker_walk", a) for a in walker] + [("cheetah_run", a) for a in cheetah]
+    for r in runs:
+        command = r.command
         assert command[command.index("--preset") + 1] == "small" and "--num-threads" in command
-        if cell.variant != "sac_true_reward":
-            assert command[command.index("--max-feedback") + 1] == "180"  # the small preset's budget names the dir
-            assert run_dir.parts[-2] == "feedback180"
-    bf16 = runs[4][2]
-    assert bf16[bf16.index("--precision") + 1] == "bf16" and runs[4][3].parts[-3] == "pebble_uniform_bf16"
+        if r.cell.variant != "sac_true_reward":
+            budget = 90 if r.name == "minmax_kmeans_half" else 180  # the small preset's budget names the dir
+            assert command[command.index("--max-feedback") + 1] == str(budget)
+            assert r.run_dir.parts[-2] == f"feedback{budget}"
+    surf = next(r for r in runs if r.name == "surf")
+    assert surf.command[surf.command.index("--reward-update-iters") + 1] == "100"
+    assert surf.run_dir.parts[-3] == "pebble_surf_iters100"
+
+
+def test_one_task_takes_its_grid_arms_or_the_ones_given():
+    runs = learning.planned(parse("--env", "cheetah_run", "--seeds", "2"))
+    assert [r.name for r in runs] == learning.GRID["cheetah_run"][0] and {r.cell.seed for r in runs} == {2}
+    bf16 = learning.planned(parse("--env", "walker_walk", "--arms", "uniform_bf16", "--seeds", "1"))[0]
+    assert bf16.command[bf16.command.index("--precision") + 1] == "bf16"
+    assert bf16.run_dir.parts[-3] == "pebble_uniform_bf16"
 
 
 def fake_run(run_dir, returns, pearson=None, wall=600.0):
@@ -51,14 +58,14 @@ def fake_run(run_dir, returns, pearson=None, wall=600.0):
 
 def test_the_table_reads_mid_and_end_returns_and_the_last_session(tmp_path):
     opts = parse(
-        "--output-dir", str(tmp_path), "--variants", "sac_true_reward", "uniform", "--seeds", "1", "2", "--no-bf16"
+        "--output-dir", str(tmp_path), "--variants", "sac_true_reward", "uniform", "--seeds", "1", "2", "--env", "walker_walk"
     )
     runs = learning.planned(opts)
     values = {
         ("sac_true_reward", 1): [100, 200, 300, 400, 500, 600],
         ("sac_true_reward", 2): [0, 0, 100, 0, 0, 200],
-        ("pebble_uniform", 1): [10, 20, 30, 40, 50, 60],
-        ("pebble_uniform", 2): [1, 2, 3, 4, 5, 6],
+        ("uniform", 1): [10, 20, 30, 40, 50, 60],
+        ("uniform", 2): [1, 2, 3, 4, 5, 6],
     }
     for cell, name, _, run_dir, _ in runs:
         fake_run(
@@ -68,9 +75,9 @@ def test_the_table_reads_mid_and_end_returns_and_the_last_session(tmp_path):
     first_table = text.split("\n\n")[0].splitlines()
     lines = {line.split(" | ")[0].strip("| "): line for line in first_table}
     assert "| 200 (200) | 300 / 100 | 400 (400) | 600 / 200 | no feedback |" in lines["sac_true_reward"]
-    assert "| 16 (16) | 30 / 3 | 33 (33) | 60 / 6 | 0.50 / 0.25 ; 0.60 / 0.30 |" in lines["pebble_uniform"]
+    assert "| 16 (16) | 30 / 3 | 33 (33) | 60 / 6 | 0.50 / 0.25 ; 0.60 / 0.30 |" in lines["uniform"]
     assert "Random policy (uniform actions, 2 episodes on the evaluation envs): 32.0 +- 2.0." in text
-    assert "| pebble_uniform | 2 | 20.0 | 50 |" in text  # wall minutes and steps/s from DONE
+    assert "| uniform | 2 | 20.0 | 50 |" in text  # wall minutes and steps/s from DONE
     assert "80 min of one-thread run time" in text
 
 
@@ -83,7 +90,7 @@ def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, c
         "--seeds",
         "1",
         "2",
-        "--no-bf16",
+        "--env", "walker_walk",
         "--out",
         str(tmp_path / "out"),
     ]
@@ -93,13 +100,13 @@ def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, c
     out = capsys.readouterr().out
     assert "2 runs, 1 already finished, 1 to run" in out and "--seed 2" in out and "--seed 1 " not in out
     assert learning.main([*argv, "--report", "--random-episodes", "1"]) == 0
-    text = (tmp_path / "out" / "summary.md").read_text()
-    assert "Not finished, left out: pebble_uniform seed 2." in text and "| pebble_uniform | 1 |" in text
-    assert (tmp_path / "out" / "walker_walk_curves.png").exists()
+    text = (tmp_path / "out" / "walker_walk_summary.md").read_text()
+    assert "Not finished, left out: uniform seed 2." in text and "| uniform | 1 |" in text
+    assert (tmp_path / "out" / "walker_walk" / "walker_walk_curves.png").exists()
 
 
 def test_bad_variants_and_workers_are_refused():
-    for argv in (["--variants", "nope"], ["--workers", "0"]):
+    for argv in (["--arms", "nope"], ["--workers", "0"]):
         with pytest.raises(SystemExit) as err:
             learning.main(argv)
         assert err.value.code == 2
