@@ -37,11 +37,11 @@ After every session it measures, on a fixed held-out set of segment pairs from t
 
 Output under --out:
   - {env}/{arm}_feedback{budget}_seed{seed}.csv;
-  - accuracy.png/.pdf (mean and 95% bootstrap CI over seeds against labels used);
+  - accuracy.png/.pdf (mean and 95% stratified-bootstrap CI (rliable) over seeds against labels used);
   - results.md: per arm, the labels needed to reach the accuracy uniform reaches with the largest budget,
     and the final metrics; then the dissertation's two claims, each as a paired difference of final accuracy
-    with its 95% bootstrap CI: (a) minmax k-means at 1000 labels against uniform at 1000, (b) minmax k-means
-    at 500 labels against uniform at 1000.
+    with its 95% stratified-bootstrap CI (rliable): (a) minmax k-means at 1000 labels against uniform at 1000,
+    (b) minmax k-means at 500 labels against uniform at 1000.
 """
 
 import argparse
@@ -71,7 +71,7 @@ from common.env import DMCEnv  # noqa: E402
 from common.files import atomic_write  # noqa: E402
 from common.harness import Progress  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
-from plots.compare import bootstrap_ci  # noqa: E402
+from plots.rliable_stats import column_means, interval  # noqa: E402
 
 SELECTORS = [
     "uniform",
@@ -359,11 +359,12 @@ def in_claims(arm: str) -> bool:
 
 
 def paired(results: dict, a: tuple, b: tuple) -> str:
-    """Mean over seeds of final accuracy of cell a minus cell b (same seeds), with its 95% bootstrap CI."""
+    """Mean over seeds of final accuracy of cell a minus cell b (same seeds), with its 95% stratified-bootstrap CI
+    (rliable)."""
     if not results.get(a) or len(results[a]) != len(results.get(b, [])):
         return "-"
     delta = np.array([ra[-1]["accuracy"] - rb[-1]["accuracy"] for ra, rb in zip(results[a], results[b])])
-    return "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *bootstrap_ci(delta, np.mean))
+    return "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *interval(delta))
 
 
 def claims(results: dict, envs) -> list:
@@ -417,14 +418,14 @@ def report(results: dict, out: Path, arms, budgets) -> str:
                     continue
                 x = np.array([r["labels_used"] for r in seeds[0]])
                 acc = np.array([[r["accuracy"] for r in rows] for rows in seeds])
-                ci = np.array(bootstrap_ci(acc, lambda a: a.mean(0))).T
+                ci = np.array(interval(acc, column_means)).T
                 colour = COLOURS[ARMS[arm][0]]
                 style = next((v for k, v in STYLES.items() if arm.endswith(k)), "-")
                 ax.plot(x, acc.mean(0), color=colour, linestyle=style, label=f"{arm} ({len(seeds)} seeds)")
                 ax.fill_between(x, ci[:, 0], ci[:, 1], color=colour, alpha=0.1, linewidth=0)
                 reached = np.flatnonzero(acc.mean(0) >= target)
                 final = acc[:, -1]
-                lo, hi = bootstrap_ci(final, np.mean)
+                lo, hi = interval(final)
                 col = {key: np.mean([rows[-1][key] for rows in seeds]) for key in ("spearman", "pearson", "logloss")}
                 # the arm's own sessions (after the common uniform first one)
                 later = {

@@ -24,15 +24,19 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 sys.path.insert(0, str(ROOT / "plots"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import sweep  # noqa: E402
 from common.env import random_policy_returns  # noqa: E402
 from common.rundir import DONE  # noqa: E402
-from compare import iqm  # noqa: E402
+from compare import colour  # noqa: E402
+from rliable_stats import interval, iqm, performance_profiles, plot_profiles, probability_of_improvement  # noqa: E402
 
 ONE_THREAD = dict(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
@@ -116,11 +120,24 @@ def run_one(command: list, log: Path) -> int:
         ).returncode
 
 
+def evaluations(run_dir: Path) -> tuple:
+    """(steps, returns) of a run's evaluations."""
+    with open(run_dir / "eval.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return np.array([float(r["step"]) for r in rows]), np.array([float(r["episode_reward"]) for r in rows])
+
+
 def eval_at(run_dir: Path, step: int) -> float:
     """Evaluation return at the first evaluation at or after `step` (evaluations wait for an episode's end)."""
-    with open(run_dir / "eval.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["step"]) >= step]
-    return float(rows[0]["episode_reward"]) if rows else float("nan")
+    steps, returns = evaluations(run_dir)
+    later = np.flatnonzero(steps >= step)
+    return float(returns[later[0]]) if len(later) else float("nan")
+
+
+def auc(run_dir: Path) -> float:
+    """The area under a run's evaluation curve over its steps, as a mean return (trapezoid rule)."""
+    steps, returns = evaluations(run_dir)
+    return float(np.trapezoid(returns, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else float(returns[0])
 
 
 def last_session(run_dir: Path) -> dict:
@@ -132,34 +149,170 @@ def last_session(run_dir: Path) -> dict:
     return rows[-1] if rows else {}
 
 
-def fmt(x: float) -> str:
-    return "n/a" if x != x else f"{x:.0f}"
+# ---------------------------------------------------------------------------------------------- held-out reward
+def heldout_set(env: str, data_root: Path, pairs: int) -> tuple:
+    """The fixed-pool benchmark's held-out segment pairs for env (its pool, made once and cached under data_root:
+    the same pairs its selectors are scored on) and the pool's (obs_dim, act_dim)."""
+    import feedback_efficiency as fe
+
+    if not (fe.pool_dir(env, data_root, False) / "pool.npz").exists():
+        fe.make_pool((env, data_root, False))
+    data = fe.load_data(env, data_root, False)
+    return fe.test_pairs(data, resolved(env, "small").segment, pairs), data["obs_dim"] + data["act_dim"]
 
 
-def table(runs: list, steps: list, random_returns: list, wall: float, commands: str, missing=()) -> str:
-    """summary.md: per arm, the return at each of `steps` (mean, IQM, per seed) and the last session's
-    reward correlation; then every run's wall time."""
-    import numpy as np
+def script_args(run_dir: Path, script: str) -> tuple:
+    """(the run's script as a module, its resolved Args from config.json)."""
+    import dataclasses
+    import importlib
 
+    module = importlib.import_module(Path(script).stem)
+    config = json.loads((run_dir / "config.json").read_text())
+    fields = {f.name for f in dataclasses.fields(module.Args)}
+    return module, module.resolve(module.Args(**{k: v for k, v in config.items() if k in fields}))
+
+
+def reward_model(run_dir: Path, script: str, dim: int):
+    """A finished run's reward ensemble (model_final.pt), built by its own script from its config.json."""
+    import torch
+
+    module, args = script_args(run_dir, script)
+    model = module.RewardEnsemble(dim, args, torch.device("cpu"))
+    model.load_state_dict(torch.load(run_dir / "model_final.pt", map_location="cpu")["reward_model"])
+    return model.eval()
+
+
+def heldout(run: Planned, test, dim: int) -> dict:
+    """The fixed-pool benchmark's metrics (preference accuracy, Pearson, Spearman, log-loss) of the run's final
+    reward model on the held-out pairs; {} for SAC on the true reward or a run without model_final.pt."""
+    import feedback_efficiency as fe
+
+    if run.cell.variant == sweep.SAC or not (run.run_dir / "model_final.pt").exists():
+        return {}
+    return fe.metrics(reward_model(run.run_dir, sweep.script(run.cell), dim), test)
+
+
+# ---------------------------------------------------------------------------------------------- report
+class Scores(NamedTuple):
+    """Per arm, seed by seed: final return, AUC, held-out metrics, the last session's Pearson."""
+
+    seeds: list
+    final: np.ndarray
+    auc: np.ndarray
+    accuracy: np.ndarray  # nan where the arm has no reward model
+    spearman: np.ndarray
+    pearson: np.ndarray
+
+
+def scores(runs: list, end: int, metrics: dict) -> dict:
     by_arm = {}
-    for cell, name, _, run_dir, _ in runs:
-        by_arm.setdefault(name, []).append((cell.seed, run_dir))
-    head = "| script | " + " | ".join(f"return at {s // 1000}k: mean (IQM) | per seed" for s in steps)
-    lines = [
-        head + " | r_hat vs true reward, last session: Pearson / Spearman |",
-        "|---" * (1 + 2 * len(steps) + 1) + "|",
-    ]
-    for name, cells in by_arm.items():
-        cols = []
-        for s in steps:
-            values = np.array([eval_at(d, s) for _, d in cells])
-            cols += [f"{fmt(values.mean())} ({fmt(iqm(values))})", " / ".join(fmt(v) for v in values)]
-        sessions = [last_session(d) for _, d in cells]
-        corr = (
-            " ; ".join(f"{float(s['reward_pearson']):.2f} / {float(s['reward_spearman']):.2f}" for s in sessions if s)
-            or "no feedback"
+    for r in runs:
+        by_arm.setdefault(r.name, []).append(r)
+    out = {}
+    for name, rs in by_arm.items():
+        held = [metrics.get(r.run_dir, {}) for r in rs]
+        sessions = [last_session(r.run_dir) for r in rs]
+        out[name] = Scores(
+            [r.cell.seed for r in rs],
+            np.array([eval_at(r.run_dir, end) for r in rs]),
+            np.array([auc(r.run_dir) for r in rs]),
+            np.array([h.get("accuracy", np.nan) for h in held]),
+            np.array([h.get("spearman", np.nan) for h in held]),
+            np.array([float(s["reward_pearson"]) if s else np.nan for s in sessions]),
         )
-        lines.append(f"| {name} | " + " | ".join(cols) + f" | {corr} |")
+    return out
+
+
+def ci(values: np.ndarray, stat=np.mean, digits: int = 0) -> str:
+    values = values[~np.isnan(values)]
+    if not len(values):
+        return "n/a"
+    lo, hi = interval(values, stat)
+    return f"{stat(values):.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def paired(a: Scores, b: Scores, field: str, digits: int) -> str:
+    """Mean of a - b over the seeds both have, its 95% CI, and a's wins."""
+    common = sorted(set(a.seeds) & set(b.seeds))
+    if not common:
+        return "n/a"
+    x = np.array([getattr(a, field)[a.seeds.index(s)] for s in common])
+    y = np.array([getattr(b, field)[b.seeds.index(s)] for s in common])
+    d = x - y
+    if np.isnan(d).any():
+        return "n/a"
+    lo, hi = interval(d)
+    return f"{d.mean():+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}], {int((d > 0).sum())}/{len(d)} seeds higher"
+
+
+CLAIMS = {
+    "(a) minmax k-means beats uniform at the same labels": ("minmax_kmeans", "uniform"),
+    "(b) minmax k-means with half the labels matches uniform": ("minmax_kmeans_half", "uniform"),
+}
+
+
+def summary(env: str, table: dict, random_returns: list, runs: list, missing: list, end: int, invocation: str):
+    """summary.md of one task: the rliable table, both claims paired by seed, the two benchmarks' link, per-seed
+    values and the cost."""
+    lines = [
+        f"# {env}, --preset small",
+        "",
+        "IQM and mean: over seeds, with 95% stratified-bootstrap CIs (rliable, 2000 replications, seeded). "
+        f"Final: the evaluation at {end // 1000}k steps; AUC: the area under the evaluation curve as a mean return; "
+        "P(> uniform): rliable's probability of improvement over uniform. Held-out: the final reward model's "
+        "preference accuracy on the fixed-pool benchmark's held-out pairs; Pearson: r_hat against the true reward "
+        "over the query pool at the last session (sessions.csv).",
+        "",
+        "| arm | seeds | final: IQM | final: mean | AUC: IQM | P(> uniform), final | P(> uniform), AUC "
+        "| held-out accuracy | held-out Spearman | last-session Pearson |",
+        "|---" * 10 + "|",
+    ]
+    base = table.get("uniform")
+    for name, t in table.items():
+        poi = [
+            "{:.2f} [{:.2f}, {:.2f}]".format(*probability_of_improvement(getattr(t, f), getattr(base, f)))
+            if base is not None and name != "uniform"
+            else "-"
+            for f in ("final", "auc")
+        ]
+        lines.append(
+            f"| {name} | {len(t.seeds)} | {ci(t.final, iqm)} | {ci(t.final)} | {ci(t.auc, iqm)} | {poi[0]} | {poi[1]} "
+            f"| {ci(t.accuracy, digits=3)} | {ci(t.spearman, digits=2)} | {ci(t.pearson, digits=2)} |"
+        )
+    lines += [
+        "",
+        "The dissertation's claims, paired by seed (arm minus uniform, mean [95% CI], seeds where higher):",
+        "",
+    ]
+    lines += ["| claim | final return | AUC | held-out accuracy |", "|---|---|---|---|"]
+    for claim, (a, b) in CLAIMS.items():
+        if a in table and b in table:
+            cells = [paired(table[a], table[b], f, d) for f, d in (("final", 0), ("auc", 0), ("accuracy", 3))]
+            lines.append(f"| {claim} | " + " | ".join(cells) + " |")
+    learned = [(t.accuracy[i], t.final[i]) for t in table.values() for i in range(len(t.seeds))]
+    learned = np.array([p for p in learned if not np.isnan(p[0])])
+    if len(learned) > 2:
+        import scipy.stats
+
+        rho, p = scipy.stats.spearmanr(learned[:, 0], learned[:, 1])
+        lines += [
+            "",
+            f"Held-out accuracy against final return over all {len(learned)} PEBBLE runs: Spearman {rho:.2f} "
+            f"(p = {p:.3f}).",
+        ]
+    lines += ["", "Per seed (final return; held-out accuracy):", ""]
+    seeds = sorted({s for t in table.values() for s in t.seeds})
+    lines += ["| arm | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
+    for name, t in table.items():
+        cells = []
+        for s in seeds:
+            if s not in t.seeds:
+                cells.append("")
+                continue
+            i = t.seeds.index(s)
+            acc = "" if np.isnan(t.accuracy[i]) else f"; {t.accuracy[i]:.3f}"
+            cells.append(f"{t.final[i]:.0f}{acc}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
         f"Random policy (uniform actions, {len(random_returns)} episodes on the evaluation envs): "
@@ -169,26 +322,49 @@ def table(runs: list, steps: list, random_returns: list, wall: float, commands: 
         "|---|---|---|---|",
     ]
     total = 0.0
-    for cell, name, _, run_dir, _ in runs:
-        done = json.loads((run_dir / DONE).read_text())
-        total += done["wall_time"] / 60
+    for r in runs:
+        done = json.loads((r.run_dir / DONE).read_text())
+        total += done["wall_time"]
         lines.append(
-            f"| {name} | {cell.seed} | {done['wall_time'] / 60:.1f} | {done['step'] / done['wall_time']:.0f} |"
+            f"| {r.name} | {r.cell.seed} | {done['wall_time'] / 60:.1f} | {done['step'] / done['wall_time']:.0f} |"
         )
     if missing:
         lines += ["", f"Not finished, left out: {', '.join(missing)}."]
     lines += [
         "",
-        f"Runs: {total:.0f} min of one-thread run time in all"
-        + (f"; this invocation took {wall / 60:.1f} min wall time" if wall is not None else "")
-        + ".",
+        f"Cost: {total / 3600:.1f} core-hours of one-thread runs for the {len(runs)} finished runs "
+        f"({total / 60 / max(1, len(runs)):.0f} min a run on average).",
         "",
         "Command:",
         "",
-        "    " + commands,
+        "    " + invocation,
         "",
     ]
     return "\n".join(lines)
+
+
+def profiles_figure(env: str, table: dict, path: Path) -> None:
+    """rliable's performance profiles of the final return, one line per arm, with 95% CI bands."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    top = max(float(np.nanmax(t.final)) for t in table.values())
+    taus = np.linspace(0.0, top * 1.02, 81)
+    profiles, cis = performance_profiles({k: t.final for k, t in table.items()}, taus)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    plot_profiles(ax, profiles, cis, taus, {k: colour(sweep_name(k)) for k in table}, "final return (tau)")
+    ax.set_title(f"{env}: performance profiles of the final return")
+    fig.tight_layout()
+    for suffix in (".png", ".pdf"):
+        fig.savefig(path.with_suffix(suffix), dpi=130)
+    plt.close(fig)
+
+
+def sweep_name(arm_name: str) -> str:
+    """The script name compare.py colours an arm by."""
+    return Path(sweep.script(sweep.Cell("", arm(arm_name).variant, 0, 0))).stem
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -203,6 +379,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", default="runs/learning")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "learning")
     p.add_argument("--random-episodes", type=int, default=10, help="random-policy episodes per seed")
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=ROOT / ".cache" / "feedback_efficiency",
+        help="the fixed-pool benchmark's pools (made here once if missing): the held-out pairs",
+    )
+    p.add_argument("--test-pairs", type=int, default=1000, help="held-out pairs (the fixed-pool benchmark's 1000)")
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     p.add_argument(
         "--report",
@@ -254,32 +437,28 @@ def main(argv=None) -> int:
 
 def report_task(opts, env, seeds, finished, todo, wall, invocation):
     args = resolved(env, opts.preset)
+    out = opts.out / env
+    out.mkdir(parents=True, exist_ok=True)
     random_returns = random_policy_returns(env, seeds, opts.random_episodes)
-    reference = opts.out / f"{env}_random_policy.csv"
+    reference = out / "random_policy.csv"
     with open(reference, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["env", "label", "step", "return"])
         mean = sum(random_returns) / len(random_returns)
         w.writerows([[env, "random policy", 0, mean], [env, "random policy", args.num_train_steps, mean]])
-    compare = [
-        sys.executable,
-        str(ROOT / "plots" / "compare.py"),
-        *[str(r.run_dir) for r in finished],
-        "--out",
-        str(opts.out / env),
-        "--per-seed",
-        "--band",
-        "ci95",
-        "--last-k",
-        "1",
-        "--reference",
-        str(reference),
-    ]
+    compare = [sys.executable, str(ROOT / "plots" / "compare.py"), *[str(r.run_dir) for r in finished]]
+    compare += ["--out", str(out), "--per-seed", "--band", "ci95", "--last-k", "1", "--reference", str(reference)]
     subprocess.run(compare, cwd=ROOT, check=True)
-    steps = [args.num_train_steps // 2, args.num_train_steps]
+    metrics = {}
+    if any((r.run_dir / "model_final.pt").exists() and r.cell.variant != sweep.SAC for r in finished):
+        test, dim = heldout_set(env, opts.data, opts.test_pairs)
+        metrics = {r.run_dir: heldout(r, test, dim) for r in finished}
+    table = scores(finished, args.num_train_steps, metrics)
     missing = [f"{r.name} seed {r.cell.seed}" for r in todo]
-    (opts.out / f"{env}_summary.md").write_text(table(finished, steps, random_returns, wall, invocation, missing))
-    print(f"wrote {opts.out / f'{env}_summary.md'} and the figures in {opts.out / env}")
+    text = summary(env, table, random_returns, finished, missing, args.num_train_steps, invocation)
+    (out / "summary.md").write_text(text + ("" if wall is None else f"\nThis invocation took {wall / 60:.1f} min.\n"))
+    profiles_figure(env, table, out / "profiles")
+    print(f"wrote {out / 'summary.md'}, the curves and the profiles in {out}")
 
 
 if __name__ == "__main__":

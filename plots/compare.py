@@ -8,14 +8,14 @@ runs/{env}/{variant}/feedback{N}/seed{S}/eval.csv; config.json, when present, na
 --out, per env:
   {env}_curves.png/.pdf   mean true episode return over seeds against environment steps (or, with
                           --x feedback, against labels used), one line per (variant, budget), a shaded band
-                          (--band std | sem | ci95, a bootstrap CI of the mean); each seed is interpolated
-                          onto a common grid within its own range only, and a line stops where fewer than
-                          --min-seeds seeds remain (the legend gives each line's seed count)
+                          (--band std | sem | ci95, rliable's stratified-bootstrap CI of the mean); each seed
+                          is interpolated onto a common grid within its own range only, and a line stops
+                          where fewer than --min-seeds seeds remain (the legend gives each line's seed count)
   {env}_per_seed.png/.pdf with --per-seed: one panel per seed (the dissertation's appendix figures)
   results.md, results.csv final return (mean of each seed's last --last-k evaluations, mean +- std over
                           seeds), max of the mean curve, area under the mean curve (as the mean return over
-                          the steps), steps to reach --threshold, the interquartile mean of the final returns
-                          with a 95% bootstrap CI, and the percentage change of the final and max returns
+                          the steps), steps to reach --threshold, rliable's interquartile mean of the final returns
+                          with its 95% stratified-bootstrap CI, and the percentage change of the final and max returns
                           against --baseline at the same budget
 Runs without evaluation rows or with unreadable files are skipped, each with its reason, and a cut-short
 last row is dropped with a note, so it works on a sweep that is still running; a path that does not exist is
@@ -32,6 +32,9 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rliable_stats import column_means, interval, iqm  # noqa: E402
 
 NEEDED = ("step", "episode_reward", "total_feedback")
 KNOWN_VARIANTS = (
@@ -179,14 +182,6 @@ def interpolate(runs, grid: np.ndarray, x: str) -> np.ndarray:
     return out
 
 
-def bootstrap_ci(samples: np.ndarray, stat, reps: int = 2000, seed: int = 0) -> tuple:
-    """95% percentile bootstrap interval of stat over resampled seeds (the rows of samples)."""
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(samples), size=(reps, len(samples)))
-    values = np.array([stat(samples[i]) for i in idx])
-    return tuple(np.percentile(values, [2.5, 97.5], axis=0))
-
-
 def curve(runs, grid: np.ndarray, x: str = "step", band: str = "std", min_seeds: int = 2) -> Curve:
     """The plotted data of one line: mean and band over seeds at each grid point with enough seeds."""
     y = interpolate(runs, grid, x)
@@ -199,23 +194,17 @@ def curve(runs, grid: np.ndarray, x: str = "step", band: str = "std", min_seeds:
         keep[first : first + (gaps[0] if len(gaps) else len(enough) - first)] = True
     y, n, g = y[:, keep], n[keep], grid[keep]
     mean = np.nanmean(y, 0) if y.size else np.zeros(0)
-    if band == "ci95":
+    if band == "ci95" and not np.isnan(y).any():  # one stratified bootstrap: each point's column on its own
+        lo, hi = interval(y, column_means) if y.size else (mean, mean)
+    elif band == "ci95":
         lo, hi = np.empty_like(mean), np.empty_like(mean)
         for j in range(len(mean)):
-            col = y[~np.isnan(y[:, j]), j]
-            lo[j], hi[j] = bootstrap_ci(col, np.mean)
+            lo[j], hi[j] = interval(y[~np.isnan(y[:, j]), j])
     else:
         std = np.array([np.std(y[~np.isnan(y[:, j]), j], ddof=1) if n[j] > 1 else 0.0 for j in range(len(mean))])
         half = std / np.sqrt(n) if band == "sem" else std
         lo, hi = mean - half, mean + half
     return Curve(g, mean, lo, hi, n)
-
-
-def iqm(scores: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% (scipy.stats.trim_mean(x, 0.25), as rliable)."""
-    s = np.sort(np.asarray(scores, dtype=np.float64))
-    cut = int(0.25 * len(s))
-    return float(s[cut : len(s) - cut].mean())
 
 
 def final_returns(runs, last_k: int) -> np.ndarray:
@@ -233,7 +222,7 @@ def summarise(groups: dict, last_k: int, threshold, baseline: str) -> list:
         grid = common_grid(runs, "step")
         c = curve(runs, grid, "step", "std", min_seeds=len(runs))  # where every seed has data
         finals = final_returns(runs, last_k)
-        lo, hi = bootstrap_ci(finals, iqm) if len(finals) > 1 else (finals[0], finals[0])
+        lo, hi = interval(finals, iqm)
         span = c.x[-1] - c.x[0]
         reach = np.flatnonzero(c.mean >= threshold) if threshold is not None else []
         rows.append(

@@ -3,6 +3,9 @@
 import json
 import sys
 
+import numpy as np
+import scipy.stats
+
 import pytest
 
 from conftest import ROOT
@@ -56,29 +59,46 @@ def fake_run(run_dir, returns, pearson=None, wall=600.0):
     (run_dir / "DONE").write_text(json.dumps(dict(step=60000, wall_time=wall)))
 
 
-def test_the_table_reads_mid_and_end_returns_and_the_last_session(tmp_path):
+FINALS = {  # arm: final return of seeds 1-4
+    "sac_true_reward": [800, 900, 700, 850],
+    "uniform": [200, 300, 250, 100],
+    "minmax_kmeans": [260, 290, 300, 400],
+    "minmax_kmeans_half": [100, 310, 200, 90],
+}
+
+
+def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_path):
     opts = parse(
-        "--output-dir", str(tmp_path), "--variants", "sac_true_reward", "uniform", "--seeds", "1", "2", "--env", "walker_walk"
+        "--output-dir", str(tmp_path), "--env", "walker_walk", "--arms", *FINALS, "--seeds", "1", "2", "3", "4"
     )
     runs = learning.planned(opts)
-    values = {
-        ("sac_true_reward", 1): [100, 200, 300, 400, 500, 600],
-        ("sac_true_reward", 2): [0, 0, 100, 0, 0, 200],
-        ("uniform", 1): [10, 20, 30, 40, 50, 60],
-        ("uniform", 2): [1, 2, 3, 4, 5, 6],
-    }
-    for cell, name, _, run_dir, _ in runs:
-        fake_run(
-            run_dir, values[name, cell.seed], None if name.startswith("sac") else 0.4 + cell.seed / 10, wall=1200.0
-        )
-    text = learning.table(runs, [30000, 60000], [30.0, 34.0], 100.0, "python benchmarks/learning.py")
-    first_table = text.split("\n\n")[0].splitlines()
-    lines = {line.split(" | ")[0].strip("| "): line for line in first_table}
-    assert "| 200 (200) | 300 / 100 | 400 (400) | 600 / 200 | no feedback |" in lines["sac_true_reward"]
-    assert "| 16 (16) | 30 / 3 | 33 (33) | 60 / 6 | 0.50 / 0.25 ; 0.60 / 0.30 |" in lines["uniform"]
-    assert "Random policy (uniform actions, 2 episodes on the evaluation envs): 32.0 +- 2.0." in text
-    assert "| uniform | 2 | 20.0 | 50 |" in text  # wall minutes and steps/s from DONE
-    assert "80 min of one-thread run time" in text
+    accuracy = {}
+    for r in runs:
+        final = FINALS[r.name][r.cell.seed - 1]
+        fake_run(r.run_dir, [0, 100, 100, 100, 100, final], None if r.name.startswith("sac") else 0.3, wall=1800.0)
+        if not r.name.startswith("sac"):
+            accuracy[r.run_dir] = dict(accuracy=0.7 + final / 10000, spearman=0.5)
+    table = learning.scores(runs, 60000, accuracy)
+    u, m = table["uniform"], table["minmax_kmeans"]
+    assert u.final.tolist() == [200, 300, 250, 100] and u.seeds == [1, 2, 3, 4]
+    assert np.allclose(u.auc, [(50 + 300 + (100 + f) / 2) / 5 for f in FINALS["uniform"]])  # trapezoids: 10k / 50k
+    assert np.isnan(table["sac_true_reward"].accuracy).all() and np.allclose(m.accuracy, 0.7 + m.final / 10000)
+    text = learning.summary("walker_walk", table, [30.0, 34.0], runs, [], 60000, "python benchmarks/learning.py")
+    rows = {}  # each arm's first row: the statistics table
+    for line in text.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split(" | ")[0].strip("| "), line.split(" | "))
+    iqm = scipy.stats.trim_mean(FINALS["uniform"], 0.25)
+    assert rows["uniform"][2].startswith(f"{iqm:.0f} [") and rows["uniform"][3].startswith("212 [")
+    poi = np.mean([(a > b) + 0.5 * (a == b) for a in FINALS["minmax_kmeans"] for b in FINALS["uniform"]])
+    assert rows["minmax_kmeans"][5].startswith(f"{poi:.2f} [")
+    d = np.subtract(FINALS["minmax_kmeans"], FINALS["uniform"])  # paired by seed: +60, -10, +50, +300
+    claim_a = next(line for line in text.splitlines() if line.startswith("| (a)"))
+    assert f"| {d.mean():+.0f} [" in claim_a and "3/4 seeds higher" in claim_a
+    claim_b = next(line for line in text.splitlines() if line.startswith("| (b)"))
+    assert "1/4 seeds higher" in claim_b and f"{np.mean(d) / 10000:+.3f} [" in claim_a
+    assert "Spearman 1.00" in text  # held-out accuracy here rises with the final return, run by run
+    assert "| uniform | 2 | 30.0 | 33 |" in text and "8.0 core-hours" in text and "16 finished runs" in text
 
 
 def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, capsys):
@@ -90,9 +110,12 @@ def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, c
         "--seeds",
         "1",
         "2",
-        "--env", "walker_walk",
+        "--env",
+        "walker_walk",
         "--out",
         str(tmp_path / "out"),
+        "--data",
+        str(tmp_path / "data"),
     ]
     runs = learning.planned(parse(*argv))
     fake_run(runs[0][3], [50, 60, 70, 80, 90, 100], 0.5)
@@ -100,9 +123,11 @@ def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, c
     out = capsys.readouterr().out
     assert "2 runs, 1 already finished, 1 to run" in out and "--seed 2" in out and "--seed 1 " not in out
     assert learning.main([*argv, "--report", "--random-episodes", "1"]) == 0
-    text = (tmp_path / "out" / "walker_walk_summary.md").read_text()
+    text = (tmp_path / "out" / "walker_walk" / "summary.md").read_text()
     assert "Not finished, left out: uniform seed 2." in text and "| uniform | 1 |" in text
-    assert (tmp_path / "out" / "walker_walk" / "walker_walk_curves.png").exists()
+    for figure in ("walker_walk_curves.png", "profiles.png", "profiles.pdf"):
+        assert (tmp_path / "out" / "walker_walk" / figure).exists()
+    assert not (tmp_path / "data").exists()  # no run has a reward model to score: no pool made
 
 
 def test_bad_variants_and_workers_are_refused():
@@ -110,3 +135,28 @@ def test_bad_variants_and_workers_are_refused():
         with pytest.raises(SystemExit) as err:
             learning.main(argv)
         assert err.value.code == 2
+
+
+def test_heldout_scores_the_runs_own_final_reward_model(small_runs):
+    import feedback_efficiency as fe
+    import torch
+
+    run_dir = small_runs[0]
+    run = learning.Planned(learning.sweep.Cell("walker_walk", "uniform", 30, 7), "uniform", [], run_dir, None)
+    obs_dim, act_dim = 24, 6
+    model = learning.reward_model(run_dir, "pebble_uniform.py", obs_dim + act_dim)
+    inputs = np.random.default_rng(0).normal(size=(12, 60, obs_dim + act_dim)).astype(np.float32)
+    r_hat = model.predict(torch.as_tensor(inputs)).numpy()
+    for sign in (1, -1):  # a pool whose true reward is the run's r_hat (then its negative)
+        data = dict(inputs=inputs, rewards=sign * r_hat, obs_dim=obs_dim, act_dim=act_dim)
+        accuracy = learning.heldout(run, fe.test_pairs(data, 10, 300), obs_dim + act_dim)["accuracy"]
+        assert accuracy > 0.99 if sign == 1 else accuracy < 0.01
+    module, args = learning.script_args(run_dir, "pebble_uniform.py")
+    torch.manual_seed(1)
+    fresh = module.RewardEnsemble(
+        obs_dim + act_dim, args, torch.device("cpu")
+    )  # the run's architecture, not its weights
+    data = dict(inputs=inputs, rewards=r_hat, obs_dim=obs_dim, act_dim=act_dim)
+    assert fe.metrics(fresh, fe.test_pairs(data, 10, 300))["accuracy"] < 0.9
+    sac = run._replace(cell=run.cell._replace(variant="sac_true_reward"))
+    assert learning.heldout(sac, None, obs_dim + act_dim) == {}

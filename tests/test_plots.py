@@ -93,17 +93,6 @@ def test_feedback_axis_keeps_the_last_evaluation_at_each_label_count(tmp_path):
     assert x.tolist() == [0, 10, 20] and y.tolist() == [1, 3, 6]
 
 
-def test_iqm_and_its_bootstrap_interval():
-    assert compare.iqm([1, 2, 3, 4, 100]) == 3.0  # the middle three of five
-    assert compare.iqm([1, 2, 3, 4, 5, 6, 7, 80]) == 4.5  # cut two from each end
-    assert compare.iqm([5.0]) == 5.0
-    assert compare.bootstrap_ci(np.full(6, 7.0), compare.iqm) == (7.0, 7.0)
-    scores = np.random.default_rng(0).normal(100, 10, size=10)
-    lo, hi = compare.bootstrap_ci(scores, compare.iqm)
-    assert lo < compare.iqm(scores) < hi and hi - lo < 20
-    assert (lo, hi) == compare.bootstrap_ci(scores, compare.iqm)  # seeded: reproducible
-
-
 def test_results_table_matches_hand_computation(tmp_path):
     steps = [0, 10, 20, 30]
     make_run(tmp_path, "quadruped_walk", "pebble_uniform", 500, 1, steps, [0, 50, 100, 100])
