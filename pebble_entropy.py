@@ -529,6 +529,68 @@ def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
     return Queries(sa1, sa2, r1, r2, at1, at2)
 
 
+def chain_closure(answers: list, m: int) -> list:
+    """King-of-the-hill's inferred preferences: answers [(better, worse)] over m segments (a chain's strict answers)
+    -> [(better, worse, answers the inference rests on)] for every pair that a path of two or more answers orders
+    and no answer asked about, fewest answers first (then by segment order)."""
+    worse = [[] for _ in range(m)]
+    for better, loser in answers:
+        worse[better].append(loser)
+    asked = {frozenset(a) for a in answers}
+    out = []
+    for top in range(m):
+        depth, frontier = {top: 0}, [top]
+        while frontier:  # breadth first: each segment below `top` at its fewest answers
+            frontier = [w for v in frontier for w in worse[v] if w not in depth and not depth.update({w: depth[v] + 1})]
+        out += [(top, w, d) for w, d in depth.items() if d >= 2 and frozenset((top, w)) not in asked]
+    return sorted(out, key=lambda t: (t[2], t[0], t[1]))
+
+
+def ask(queries: Queries, shown: Queries, pool, progress, teacher, labeller, args: Args, rng) -> tuple:
+    """The session's answers as labelled pairs (sa1, sa2, labels; the segments of `queries`, the labeller shown
+    `shown`) and how many of them were inferred. pairs: one answer per query. king: a chain of len(queries)
+    answers: the first champion is segment 1 of the first query, the k-th challenger segment 2 of the k-th query (the
+    selector's order); each answer is asked with the champion on the left, and a preferred challenger becomes the
+    champion. A skip or an 'equal' keeps the champion and orders nothing; at most king_inferred_per_answer
+    inferred labels per answer are kept, those resting on the fewest answers first."""
+    session = progress.sessions + 1
+    if args.feedback_mode == "pairs":
+        kept, labels = labeller.label(shown, pool, session, progress.step, teacher, rng)
+        return queries.sa1[kept], queries.sa2[kept], labels, 0
+    n = len(queries.sa1)
+    chain = [(0, 0)] + [(1, k) for k in range(n)]  # (side, query) of each segment: the first champion, the challengers
+    champion, pairs, answers = 0, [], []
+    for k in range(1, n + 1):
+        one = chain_pair(shown, chain[champion], chain[k])
+        kept, labels = labeller.label(one, pool, session, progress.step, teacher, rng, first=k - 1, total=n)
+        if len(kept):
+            pairs.append((champion, k, int(labels[0])))
+            if labels[0] in (0, 1):  # 'equal' (EQUAL) orders nothing
+                answers.append((champion, k) if labels[0] == 0 else (k, champion))
+                champion = k if labels[0] == 1 else champion
+    inferred = chain_closure(answers, n + 1)[: int(args.king_inferred_per_answer * n)]
+    pairs += [(better, worse, 0) for better, worse, _ in inferred]  # label 0: segment 1 preferred
+    if inferred:  # a label store keeps them, marked inferred, after the session's answers
+        shown_pairs = [chain_pair(shown, chain[a], chain[b]) for a, b, _ in inferred]
+        labeller.record_inferred(Queries(*map(np.concatenate, zip(*shown_pairs))), pool, session, progress.step, n)
+    segment = [queries[side][i] for side, i in chain]
+    sa1 = np.stack([segment[a] for a, _, _ in pairs]) if pairs else queries.sa1[:0]
+    sa2 = np.stack([segment[b] for _, b, _ in pairs]) if pairs else queries.sa2[:0]
+    return sa1, sa2, np.array([label for _, _, label in pairs], np.int64), len(inferred)
+
+
+def label_capacity(args: Args) -> int:
+    """The labels a run can store: one per answer, and with --feedback-mode king the inferred ones besides."""
+    king = args.feedback_mode == "king"
+    return args.max_feedback + (int(args.king_inferred_per_answer * args.max_feedback) if king else 0)
+
+
+def chain_pair(q: Queries, a: tuple, b: tuple) -> Queries:
+    """One query: segment a against segment b, each (side, index) of q (side 0: segment 1, 1: segment 2)."""
+    (sa, i), (sb, j) = a, b
+    return Queries(*(q[k + s][x : x + 1] for k in (0, 2, 4) for s, x in ((sa, i), (sb, j))))
+
+
 # ==================================== VARIANT: QUERY SELECTION: begin ====================================
 def validate_selection(args: Args) -> None:
     """Entropy sampling has no options of its own to check."""
@@ -640,7 +702,7 @@ def main(args: Args) -> dict:
     reward_model = RewardEnsemble(env.obs_dim + env.act_dim, args, device)
     speed.apply(args, agent, reward_model)  # fast CPU kernels of the reward nets; --compile (common/speed.py)
     preload = run.preload_labels(env.obs_dim, env.act_dim)  # labelled pairs of earlier runs, or None
-    size = args.max_feedback + (0 if preload is None else len(preload[2]))
+    size = label_capacity(args) + (0 if preload is None else len(preload[2]))
     renders = args.teacher == "human" or args.show_queries  # the pool keeps MuJoCo's states for the clips
     pool, prefs = reward_data(env, buffer, size, renders, args, device)  # the query pool, the labelled pairs
     teacher = Teacher.from_args(args)  # the simulated B-Pref teacher (--teacher-*)

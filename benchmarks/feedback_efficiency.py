@@ -201,11 +201,16 @@ def fill_pool(module, data: dict, pool=None):
 
 
 class SeenLabeller:
-    """The scripts' labeller interface with the simulated teacher answering; keeps the queries it was shown."""
+    """The scripts' labeller interface with the simulated teacher answering; keeps the queries it was shown in the
+    session (with --feedback-mode king one call per answer, `first` its place in the session)."""
 
-    def label(self, queries, pool, session, step, teacher, rng):
-        self.shown = queries
+    def label(self, queries, pool, session, step, teacher, rng, first=0, total=None):
+        seen = zip(self.shown, queries) if first else None
+        self.shown = queries if first == 0 else type(queries)(*(np.concatenate(pair) for pair in seen))
         return teacher.label(queries.r1, queries.r2, rng)
+
+    def record_inferred(self, queries, pool, session, step, first):
+        """No label store here."""
 
 
 def reward_store(module, data: dict, budget: int, args):
@@ -217,7 +222,7 @@ def reward_store(module, data: dict, budget: int, args):
     rows = torch.as_tensor(inputs[-n:].reshape(n * horizon, -1))
     buffer.obs[:], buffer.act[:], buffer.size = rows[:, :obs_dim], rows[:, obs_dim:], n * horizon
     env = SimpleNamespace(episode_length=horizon, obs_dim=obs_dim, act_dim=data["act_dim"], state_dim=0)
-    pool, prefs = module.reward_data(env, buffer, budget, False, args, CPU)
+    pool, prefs = module.reward_data(env, buffer, module.label_capacity(args), False, args, CPU)
     pool = fill_pool(module, data, pool)
     return pool, prefs, n * horizon  # the step at which a run would have these: every stored step done
 

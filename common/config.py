@@ -162,6 +162,13 @@ class FeedbackArgs(RunArgs):
     """address the labelling page binds (a cluster node's page is reached by SSH port forwarding)"""
     label_port: int = 0
     """port of the labelling page (0: a free one; the URL is printed)"""
+    feedback_mode: Literal["pairs", "king"] = "pairs"
+    """pairs: each answer labels its own pair (PEBBLE). king: king-of-the-hill (the dissertation's sections 3.8 and
+    6): the winner of each answer meets the next challenger, and the preferences the session's chain implies by
+    transitivity become labels too; the budget counts answers (docs/king-of-the-hill.md)"""
+    king_inferred_per_answer: float = 1.0
+    """--feedback-mode king: at most this many inferred labels per answer of a session, those resting on the fewest
+    answers first"""
     teacher_beta: float = -1.0
     """teacher rationality (Bradley-Terry temperature); <= 0 gives a perfectly rational teacher"""
     teacher_gamma: float = 1.0
@@ -180,6 +187,7 @@ POSITIVE += ("ensemble_size", "batch_size", "hidden_dim", "hidden_depth", "top_k
 POSITIVE += ("num_eval_episodes", "replay_buffer_capacity", "critic_target_update_frequency", "checkpoint_every")
 POSITIVE += ("reward_lr", "actor_lr", "critic_lr", "alpha_lr", "init_temperature")
 NONNEGATIVE = ("num_seed_steps", "num_unsup_steps", "reset_update", "num_threads", "snapshot_every")
+NONNEGATIVE += ("king_inferred_per_answer",)
 UNIT = ("teacher_eps_mistake", "teacher_eps_skip", "teacher_eps_equal")  # in [0, 1]
 
 

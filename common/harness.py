@@ -242,7 +242,7 @@ class Run:
             print(f"resuming {self.dir} at step {self.progress.step}", file=sys.stderr)
         tables = dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS)
         if self.feedback:
-            tables.update(sessions=SESSION_COLUMNS)
+            tables.update(sessions=SESSION_COLUMNS + (("inferred",) if args.feedback_mode == "king" else ()))
         resume = (self.saved["log_rows"], self.progress.step) if self.saved is not None else None
         try:
             self.logger = RunLogger(self.dir, tables, resume, self.progress.elapsed, self.wandb_options())
@@ -310,6 +310,7 @@ class Run:
             f"feedback {s['total_feedback']}/{self.feedback}, reward accuracy {s['reward_accuracy']:.3f} after "
             f"{s['reward_epochs']} epochs, r_hat vs true reward: Pearson {s['reward_pearson']:.3f}, Spearman "
             f"{s['reward_spearman']:.3f}, {s['select_time'] + s['train_time'] + s['relabel_time']:.1f} s"
+            + (f", {s['inferred']} labels inferred" if "inferred" in s else "")
         )
 
     def save_checkpoint(self) -> None:

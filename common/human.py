@@ -128,8 +128,11 @@ def export_npz(store: Path, out: Path) -> int:
 class Session:
     """The queries open for labelling: what the page shows and the server accepts."""
 
-    def __init__(self, number: int, step: int, keys: list, answered: dict, clip_dir: Path):
+    def __init__(self, number: int, step: int, keys: list, answered: dict, clip_dir: Path, first: int = 0, total=None):
         self.number, self.step, self.keys, self.clip_dir = number, step, keys, clip_dir
+        # the place of its first query in the feedback session and the session's size (king-of-the-hill asks its
+        # chain one query at a time)
+        self.first, self.total = first, first + len(keys) if total is None else total
         self.answers = dict(answered)  # index -> answer
         self.ready = 0  # clips rendered so far, in order
         self.done = threading.Event()
@@ -137,7 +140,7 @@ class Session:
             self.done.set()
 
     def query_id(self, index: int) -> str:
-        return f"{self.number}-{index + 1}"
+        return f"{self.number}-{self.first + index + 1}"
 
 
 class LabelServer(http.server.ThreadingHTTPServer):
@@ -195,7 +198,12 @@ class Handler(http.server.BaseHTTPRequestHandler):
             if session is None:
                 return self.reply(200, dict(task=self.server.task, open=False))
             queries = [
-                dict(id=session.query_id(i), number=i + 1, answered=i in session.answers, ready=i < session.ready)
+                dict(
+                    id=session.query_id(i),
+                    number=session.first + i + 1,
+                    answered=i in session.answers,
+                    ready=i < session.ready,
+                )
                 for i in range(len(session.keys))
             ]
             return self.reply(
@@ -207,6 +215,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
                     open=True,
                     session=session.number,
                     step=session.step,
+                    first=session.first,
+                    total=session.total,
                     queries=queries,
                 ),
             )
@@ -217,7 +227,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
                 return
             if index >= session.ready:
                 return self.error(404, f"the clips of query {parts[1]} are still being rendered")
-            return self.reply(200, (session.clip_dir / f"{index + 1}_{parts[2]}").read_bytes(), "video/mp4")
+            clip = session.clip_dir / f"{session.first + index + 1}_{parts[2]}"
+            return self.reply(200, clip.read_bytes(), "video/mp4")
         return self.error(404, f"no such page: {url.path}")
 
     def open_index(self, query_id: str, session: Session, answered_ok: bool = False):
@@ -229,13 +240,14 @@ class Handler(http.server.BaseHTTPRequestHandler):
         if int(number) != session.number:
             self.error(409, f"query {query_id} is not open: session {session.number} is")
             return None
-        if not 1 <= int(index) <= len(session.keys):
-            self.error(404, f"unknown query {query_id!r}: session {session.number} has {len(session.keys)}")
+        local = int(index) - 1 - session.first  # the page's numbers count the whole feedback session
+        if not 0 <= local < len(session.keys):
+            self.error(404, f"unknown query {query_id!r}: session {session.number} has {len(session.keys)} open")
             return None
-        if not answered_ok and int(index) - 1 in session.answers:
+        if not answered_ok and local in session.answers:
             self.error(409, f"query {query_id} is answered already")
             return None
-        return int(index) - 1
+        return local
 
     def do_POST(self):
         url = urllib.parse.urlparse(self.path)
@@ -297,29 +309,31 @@ class Labeller:
             self.worker = threading.Thread(target=self.render_worker, daemon=True)
             self.worker.start()
 
-    def label(self, queries, pool, session_number: int, step: int, teacher, rng):
+    def label(self, queries, pool, session_number: int, step: int, teacher, rng, first: int = 0, total=None):
+        """(kept, labels) of the queries, the session's queries first, first + 1, ... (king-of-the-hill asks its
+        chain one query at a time)."""
         if self.kind == "oracle" and not self.show:
             return teacher.label(queries.r1, queries.r2, rng)
         keys = [digest(a, b) for a, b in zip(queries.sa1, queries.sa2)]
         if self.kind == "replay":
             answers = {}
             for i, key in enumerate(keys):
-                record = self.store.get(session_number, i, key)
+                record = self.store.get(session_number, first + i, key)
                 if record is None:
                     raise SystemExit(
-                        f"error: {self.store.path} has no answer for session {session_number}, query {i + 1} (a "
-                        f"different run, seed or flags?)"
+                        f"error: {self.store.path} has no answer for session {session_number}, query {first + i + 1} "
+                        f"(a different run, seed or flags?)"
                     )
                 answers[i] = record["answer"]
             return self.labels(answers, len(keys))
         answered = {}
         for i, key in enumerate(keys):
-            record = self.store.get(session_number, i, key)
+            record = self.store.get(session_number, first + i, key)
             if record is not None:
                 answered[i] = record["answer"]
         clip_dir = self.run_dir / "queries" / f"session{session_number}"
         clip_dir.mkdir(parents=True, exist_ok=True)
-        session = Session(session_number, step, keys, answered, clip_dir)
+        session = Session(session_number, step, keys, answered, clip_dir, first, total)
         self.pending = dict(queries=queries, obs_dim=pool.obs_dim)
         if self.kind == "oracle":  # --show-queries: the oracle answers, and the clips and page are made as for a person
             kept, labels = teacher.label(queries.r1, queries.r2, rng)
@@ -349,6 +363,30 @@ class Labeller:
                 )
         return self.labels(session.answers, len(keys))  # the page keeps showing the session, answered
 
+    def record_inferred(self, queries, pool, session_number: int, step: int, first: int) -> None:
+        """Stores the labels a king-of-the-hill chain inferred (segment 1 preferred; labeller 'inferred'), at the
+        session's places first, first + 1, ... after its answers. Nothing without a store (the oracle alone) or into
+        the store a replay reads."""
+        if self.store is None or self.kind == "replay":
+            return
+        for j in range(len(queries.sa1)):
+            self.store.add(
+                dict(
+                    query_id=f"{session_number}-inferred-{j + 1}",
+                    session=session_number,
+                    index=first + j,
+                    step=step,
+                    answer="left",
+                    label=0,
+                    seconds=None,
+                    time=time.time(),
+                    labeller="inferred",
+                    digest=digest(queries.sa1[j], queries.sa2[j]),
+                    seg1=segment_record(queries.sa1[j], queries.r1[j], pool.obs_dim),
+                    seg2=segment_record(queries.sa2[j], queries.r2[j], pool.obs_dim),
+                )
+            )
+
     @staticmethod
     def labels(answers: dict, n: int) -> tuple:
         kept = np.array([i for i in range(n) if ANSWERS[answers[i]] is not None], np.int64)
@@ -373,7 +411,7 @@ class Labeller:
         horizon = queries.sa1.shape[1]
         for i in range(len(queries.sa1)):
             for side, (slot, start) in (("left", queries.at1[i]), ("right", queries.at2[i])):
-                path = session.clip_dir / f"{i + 1}_{side}.mp4"
+                path = session.clip_dir / f"{session.first + i + 1}_{side}.mp4"
                 if not path.exists():
                     frames = self.render_env.render_states(pool.states[slot, start : start + horizon], *CLIP_SIZE)
                     write_mp4(path, frames, FPS)
@@ -384,7 +422,7 @@ class Labeller:
         record = dict(
             query_id=session.query_id(index),
             session=session.number,
-            index=index,
+            index=session.first + index,
             step=session.step,
             answer=answer,
             label=ANSWERS[answer],

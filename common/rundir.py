@@ -67,6 +67,11 @@ def check_flags(args) -> None:
         raise ValueError(f"--tag may hold only letters, digits, '.', '_' and '-' (and no '..'), got {args.tag!r}")
 
 
+# Flags added after runs were made, with the value every run before them had: a config.json without the flag is
+# the same run as one with it at this value (so a run made before a flag existed resumes under the code after).
+ADDED_FLAGS = {"feedback_mode": "pairs", "king_inferred_per_answer": 1.0}
+
+
 def config_differences(path: Path, args: dict) -> list:
     """Flags whose value differs from the run recorded in path/config.json (all of them if it is unreadable)."""
     try:
@@ -74,7 +79,10 @@ def config_differences(path: Path, args: dict) -> list:
     except (OSError, ValueError):
         return ["config.json missing or unreadable"]
     args = json.loads(json.dumps(args))  # as config.json holds them (tuples become lists)
-    return sorted(k for k, v in args.items() if k not in IGNORED_FLAGS and saved.get(k, object()) != v)
+    missing = object()
+    return sorted(
+        k for k, v in args.items() if k not in IGNORED_FLAGS and saved.get(k, ADDED_FLAGS.get(k, missing)) != v
+    )
 
 
 def plan_run_dir(path: Path, overwrite: bool, resume: str, args: dict) -> str:

@@ -271,6 +271,36 @@ RIVAL_MUTANTS = {
     ),
 }
 
+# king-of-the-hill's chain (the shared code of every script, tested on pebble_uniform.py): name: (what the break
+# does, text, replacement), tested by tests/test_king.py's fast tests on the copy (CLEANPEBBLE_KING_SCRIPT)
+KING_MUTANTS = {
+    "king_champion_never_changes": (
+        "a preferred challenger does not become the champion",
+        "champion = k if labels[0] == 1 else champion",
+        "champion = champion",
+    ),
+    "king_infers_through_equals": (
+        "an 'equal' answer orders the challenger above the champion",
+        "if labels[0] in (0, 1):  # 'equal' (EQUAL) orders nothing",
+        "if True:",
+    ),
+    "king_cap_longest_first": (
+        "the cap keeps the inferences resting on the most answers",
+        "return sorted(out, key=lambda t: (t[2], t[0], t[1]))",
+        "return sorted(out, key=lambda t: (-t[2], t[0], t[1]))",
+    ),
+    "king_closure_skips_two_answer_paths": (
+        "paths of two answers infer nothing",
+        "if d >= 2 and frozenset((top, w)) not in asked",
+        "if d >= 3 and frozenset((top, w)) not in asked",
+    ),
+    "king_budget_counts_inferred": (
+        "the inferred labels count as answers given",
+        "progress.labeled_feedback += len(labels) - inferred  # answers that gave a label",
+        "progress.labeled_feedback += len(labels)",
+    ),
+}
+
 
 def replaced(source: str, old: str, new: str, name: str, where: str) -> str:
     count = source.count(old)
@@ -286,6 +316,11 @@ def apply(source: str, name: str) -> str:
 
 def job(name: str, tmp: Path) -> tuple:
     """Writes the mutant's copies under tmp; returns the pytest arguments and environment that test it."""
+    if name in KING_MUTANTS:
+        path = tmp / SCRIPT.name
+        _, old, new = KING_MUTANTS[name]
+        path.write_text(replaced(SCRIPT.read_text(), old, new, name, SCRIPT.name))
+        return ["tests/test_king.py", "-m", "not slow"], dict(CLEANPEBBLE_KING_SCRIPT=str(path))
     if name in MUTANTS:
         path = tmp / SCRIPT.name
         path.write_text(apply(SCRIPT.read_text(), name))
@@ -302,7 +337,7 @@ def main() -> int:
     parser.add_argument("names", nargs="*", help="mutants to run (default: all)")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     opts = parser.parse_args()
-    what = {**{k: v[0] for k, v in MUTANTS.items()}, **{k: v[0] for k, v in RIVAL_MUTANTS.items()}}
+    what = {k: v[0] for table in (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS) for k, v in table.items()}
     if opts.list:
         for name, text in what.items():
             print(f"{name:38s} {text}")
