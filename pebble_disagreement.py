@@ -641,13 +641,14 @@ def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, label
     t0 = time.time()
     queries = sample_uniform(pool, n, args, rng) if first else select_queries(pool, reward_model, prefs, n, args, rng)
     t1 = time.time()
-    kept, labels = labeller.label(queries, pool, progress.sessions + 1, progress.step, teacher, rng)
-    prefs.add(queries.sa1[kept], queries.sa2[kept], labels)
+    sa1, sa2, labels, inferred = ask(queries, queries, pool, progress, teacher, labeller, args, rng)
+    prefs.add(sa1, sa2, labels)
     progress.total_feedback += n
-    progress.labeled_feedback += len(labels)
+    progress.labeled_feedback += len(labels) - inferred  # answers that gave a label
     progress.sessions += 1
     accuracy, epochs = train_reward(reward_model, prefs, args, rng)
-    row = dict(step=progress.step, session=progress.sessions, queries=n, labeled=len(labels), reward_epochs=epochs)
+    row = dict(step=progress.step, session=progress.sessions, queries=n, labeled=len(labels) - inferred)
+    row.update(reward_epochs=epochs, **(dict(inferred=inferred) if args.feedback_mode == "king" else {}))
     row.update(total_feedback=progress.total_feedback, labeled_feedback=progress.labeled_feedback)
     row.update(reward_accuracy=accuracy, thres_skip=teacher.thres_skip, thres_equal=teacher.thres_equal)
     return dict(row, select_time=t1 - t0, train_time=time.time() - t1)
