@@ -96,8 +96,16 @@ ARMS = {
 # each runs its own session (feedback_session). Not in the default grid: at their defaults' reward steps (QPA 2000,
 # SURF 1000 per label and 128 pairs) a cell at 1000 labels is hours of CPU (docs/feedback-efficiency.md).
 RIVALS = {"qpa": ("qpa", {}), "surf": ("surf", {})}
+# King-of-the-hill feedback (docs/king-of-the-hill.md): the uniform selector's pairs asked as a chain, at the default
+# cap of inferred labels per answer, with none (the chain alone) and with three. Not in the default grid.
+KING = {
+    "uniform_king": ("uniform", dict(feedback_mode="king")),
+    "uniform_king_cap0": ("uniform", dict(feedback_mode="king", king_inferred_per_answer=0.0)),
+    "uniform_king_cap3": ("uniform", dict(feedback_mode="king", king_inferred_per_answer=3.0)),
+}
 DEFAULT_ARMS = list(ARMS)
 ARMS.update(RIVALS)
+ARMS.update(KING)
 CPU = torch.device("cpu")
 FULL = dict(steps=30000, hidden=256, batch=256, snapshots=6, episodes=5, seed_steps=1000, unsup=2000)
 QUICK = dict(steps=3000, hidden=64, batch=64, snapshots=2, episodes=2, seed_steps=500, unsup=1000)
@@ -343,6 +351,7 @@ def protocol(arm: str, data: dict, budget: int, seed: int, opts, test=None, proj
                 diversity=projection.diversity(pair_features(queries)),
                 return_gap=return_gap(queries),
                 select_time=row["select_time"],
+                **({"inferred": row["inferred"]} if "inferred" in row else {}),
             )
         )
     return rows
@@ -355,7 +364,14 @@ COLOURS = dict(
         ("#1f77b4", "#9467bd", "#ff7f0e", "#7f7f7f", "#8c564b", "#2ca02c", "#d62728", "#17becf", "#bcbd22"),
     )
 )
-STYLES = {"pair": "--", "diverse": "-.", "literal": ":"}  # an arm's line: its selector's colour, its flags' dash
+STYLES = {
+    "pair": "--",
+    "diverse": "-.",
+    "literal": ":",
+    "king": "--",
+    "cap0": ":",
+    "cap3": "-.",
+}  # an arm's line: its selector's colour, its flags' dash
 
 
 def in_claims(arm: str) -> bool:

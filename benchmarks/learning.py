@@ -56,6 +56,8 @@ ARMS = {
     # SURF's 1000 reward iterations per session cost 5-8 h of a run at --preset small (docs/rivals.md)
     "surf": Arm("surf", ("--reward-update-iters", "100", "--tag", "iters100")),
     "uniform_bf16": Arm("uniform", ("--precision", "bf16", "--tag", "bf16")),
+    # king-of-the-hill feedback (docs/king-of-the-hill.md), not in the grid: --arms uniform uniform_king
+    "uniform_king": Arm("uniform", ("--feedback-mode", "king", "--tag", "king")),
 }
 # The default grid: per task, its arms and seeds (docs/learning.md). Seed by seed, the tasks interleaved.
 GRID = {
@@ -343,7 +345,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
     return "\n".join(lines)
 
 
-def profiles_figure(env: str, table: dict, path: Path) -> None:
+def profiles_figure(env: str, table: dict, colours: dict, path: Path) -> None:
     """rliable's performance profiles of the final return, one line per arm, with 95% CI bands."""
     import matplotlib
 
@@ -354,17 +356,12 @@ def profiles_figure(env: str, table: dict, path: Path) -> None:
     taus = np.linspace(0.0, top * 1.02, 81)
     profiles, cis = performance_profiles({k: t.final for k, t in table.items()}, taus)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    plot_profiles(ax, profiles, cis, taus, {k: colour(sweep_name(k)) for k in table}, "final return (tau)")
+    plot_profiles(ax, profiles, cis, taus, colours, "final return (tau)")
     ax.set_title(f"{env}: performance profiles of the final return")
     fig.tight_layout()
     for suffix in (".png", ".pdf"):
         fig.savefig(path.with_suffix(suffix), dpi=130)
     plt.close(fig)
-
-
-def sweep_name(arm_name: str) -> str:
-    """The script name compare.py colours an arm by."""
-    return Path(sweep.script(sweep.Cell("", arm(arm_name).variant, 0, 0))).stem
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -457,7 +454,8 @@ def report_task(opts, env, seeds, finished, todo, wall, invocation):
     missing = [f"{r.name} seed {r.cell.seed}" for r in todo]
     text = summary(env, table, random_returns, finished, missing, args.num_train_steps, invocation)
     (out / "summary.md").write_text(text + ("" if wall is None else f"\nThis invocation took {wall / 60:.1f} min.\n"))
-    profiles_figure(env, table, out / "profiles")
+    colours = {r.name: colour(r.run_dir.parts[-3]) for r in finished}  # as compare.py colours the curves
+    profiles_figure(env, table, colours, out / "profiles")
     print(f"wrote {out / 'summary.md'}, the curves and the profiles in {out}")
 
 

@@ -46,6 +46,9 @@ KNOWN_VARIANTS = (
     "pebble_entropy",
     "sac_true_reward",
     "pebble_kcenter",
+    "pebble_qpa",
+    "pebble_rune",
+    "pebble_surf",
 )
 PALETTE = (
     "#1f77b4",
@@ -59,6 +62,11 @@ PALETTE = (
     "#17becf",
     "#bcbd22",
     "#7f7f7f",
+    "#aec7e8",
+    "#ffbb78",
+    "#98df8a",
+    "#c5b0d5",
+    "#f7b6d2",
 )
 BUDGET_STYLES = ("-", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))
 

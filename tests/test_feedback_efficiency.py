@@ -36,7 +36,7 @@ def opts(*argv):
 RIVAL_FLAGS = {"qpa": {}, "surf": dict(inv_label_ratio=2, mu=1)}
 
 
-@pytest.mark.parametrize("arm", fe.ARMS)
+@pytest.mark.parametrize("arm", [a for a in fe.ARMS if a not in fe.KING])  # king's: its own test below
 def test_every_arm_learns_a_linear_reward_above_90_percent(linear_pool, arm, monkeypatch):
     if arm in RIVAL_FLAGS:
         monkeypatch.setitem(fe.ARMS, arm, (arm, RIVAL_FLAGS[arm]))
@@ -94,7 +94,9 @@ def test_default_grid_runs_every_arm_at_1000_and_the_claims_arms_at_500():
         ["uniform", "minmax_kmeans", "minmax_kmeans_pair", "minmax_kmeans_diverse", "minmax_kmeans_literal"]
     )
     assert (
-        {arm for _, arm, budget, _ in cells if budget == 1000} == set(fe.DEFAULT_ARMS) == set(fe.ARMS) - {"qpa", "surf"}
+        {arm for _, arm, budget, _ in cells if budget == 1000}
+        == set(fe.DEFAULT_ARMS)
+        == set(fe.ARMS) - {"qpa", "surf", *fe.KING}
     )
     assert len(cells) == 2 * 5 * (len(fe.DEFAULT_ARMS) + 5) and len(set(cells)) == len(cells)
     assert [c[2] for c in cells] == sorted((c[2] for c in cells), reverse=True)  # the longest first
@@ -257,3 +259,13 @@ def test_the_rivals_run_their_own_pool_and_label_buffer(linear_pool):
     assert np.array_equal(s1.numpy(), q.sa1) and np.array_equal(s2.numpy(), q.sa2) and q.sa1.shape[1] == 20
     rows = fe.protocol("surf", linear_pool, budget=20, seed=0, opts=opts("--reward-update-iters", "10"))
     assert [r["labels_used"] for r in rows] == [10, 20]
+
+
+def test_king_arms_count_answers_and_log_what_the_chain_inferred(linear_pool):
+    rows = {arm: fe.protocol(arm, linear_pool, budget=100, seed=0, opts=opts()) for arm in fe.KING}
+    for arm, cap in (("uniform_king", 1.0), ("uniform_king_cap0", 0.0), ("uniform_king_cap3", 3.0)):
+        assert [r["labels_used"] for r in rows[arm]] == list(range(10, 101, 10))  # the budget counts answers
+        assert all(0 <= r["inferred"] <= cap * 10 for r in rows[arm]), rows[arm]
+    assert sum(r["inferred"] for r in rows["uniform_king_cap3"]) > sum(r["inferred"] for r in rows["uniform_king"]) > 0
+    assert all(r["inferred"] == 0 for r in rows["uniform_king_cap0"])
+    assert min(r["accuracy"] for arm in rows for r in rows[arm]) > 0.8  # every label is right: the oracle's order

@@ -44,6 +44,9 @@ def test_one_task_takes_its_grid_arms_or_the_ones_given():
     bf16 = learning.planned(parse("--env", "walker_walk", "--arms", "uniform_bf16", "--seeds", "1"))[0]
     assert bf16.command[bf16.command.index("--precision") + 1] == "bf16"
     assert bf16.run_dir.parts[-3] == "pebble_uniform_bf16"
+    king = learning.planned(parse("--env", "walker_walk", "--arms", "uniform_king", "--seeds", "1"))[0]
+    assert king.command[king.command.index("--feedback-mode") + 1] == "king"
+    assert king.run_dir.parts[-3] == "pebble_uniform_king"
 
 
 def fake_run(run_dir, returns, pearson=None, wall=600.0):
