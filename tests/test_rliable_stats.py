@@ -22,7 +22,9 @@ def test_iqm_is_the_25_percent_trimmed_mean():
 
 def test_interval_matches_a_plain_percentile_bootstrap_and_is_seeded():
     x = np.random.default_rng(0).normal(100, 10, size=10)
+    np.random.seed(123)
     lo, hi = st.interval(x, st.iqm)
+    np.random.seed(456)  # whatever numpy's global state is before (another process, another caller): the same CI
     assert lo < st.iqm(x) < hi and (lo, hi) == st.interval(x, st.iqm)
     rng = np.random.default_rng(1)
     means = x[rng.integers(0, len(x), size=(20000, len(x)))].mean(1)
