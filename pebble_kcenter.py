@@ -548,8 +548,11 @@ def chain_closure(answers: list, m: int) -> list:
     out = []
     for top in range(m):
         depth, frontier = {top: 0}, [top]
-        while frontier:  # breadth first: each segment below `top` at its fewest answers
-            frontier = [w for v in frontier for w in worse[v] if w not in depth and not depth.update({w: depth[v] + 1})]
+        for v in frontier:  # breadth first (the list grows as it is read): each segment below `top` at its fewest
+            for w in worse[v]:
+                if w not in depth:
+                    depth[w] = depth[v] + 1
+                    frontier.append(w)
         out += [(top, w, d) for w, d in depth.items() if d >= 2 and frozenset((top, w)) not in asked]
     return sorted(out, key=lambda t: (t[2], t[0], t[1]))
 
