@@ -184,6 +184,22 @@ def reward_model(run_dir: Path, script: str, dim: int):
     return model.eval()
 
 
+def seen_by_pref_ppo(run_dir: Path, test):
+    """The held-out pairs as a pref_ppo.py run's reward model reads them: with --bpref-quirks and --normalize its
+    inputs are observations normalised by the running statistics, here the run's final ones (model_final.pt)."""
+    import torch
+
+    module, args = script_args(run_dir, "pref_ppo.py")
+    if not (args.bpref_quirks and args.normalize):
+        return test
+    stats = torch.load(run_dir / "model_final.pt", map_location="cpu")["obs_norm"]
+    norm = module.ObsNormaliser(len(stats["mean"]), True)
+    norm.load_state_dict({k: v.numpy() for k, v in stats.items()})
+    d = len(norm.mean)
+    seen = lambda sa: np.concatenate([norm(sa[..., :d].reshape(-1, d)).reshape(*sa.shape[:-1], d), sa[..., d:]], -1)  # noqa: E731
+    return test._replace(sa1=seen(test.sa1), sa2=seen(test.sa2))
+
+
 def heldout(run: Planned, test, dim: int) -> dict:
     """The fixed-pool benchmark's metrics (preference accuracy, Pearson, Spearman, log-loss) of the run's final
     reward model on the held-out pairs; {} for SAC on the true reward or a run without model_final.pt."""
@@ -191,6 +207,8 @@ def heldout(run: Planned, test, dim: int) -> dict:
 
     if run.cell.variant == sweep.SAC or not (run.run_dir / "model_final.pt").exists():
         return {}
+    if run.cell.variant == sweep.PPO:
+        test = seen_by_pref_ppo(run.run_dir, test)
     return fe.metrics(reward_model(run.run_dir, sweep.script(run.cell), dim), test)
 
 
@@ -206,6 +224,11 @@ class Scores(NamedTuple):
     pearson: np.ndarray
 
 
+def run_end(run_dir: Path, end: int) -> int:
+    """The run's own last step (its config's num_train_steps; pref_ppo.py runs longer than PEBBLE), else `end`."""
+    return json.loads((run_dir / "config.json").read_text()).get("num_train_steps", end)
+
+
 def scores(runs: list, end: int, metrics: dict) -> dict:
     by_arm = {}
     for r in runs:
@@ -216,7 +239,7 @@ def scores(runs: list, end: int, metrics: dict) -> dict:
         sessions = [last_session(r.run_dir) for r in rs]
         out[name] = Scores(
             [r.cell.seed for r in rs],
-            np.array([eval_at(r.run_dir, end) for r in rs]),
+            np.array([eval_at(r.run_dir, run_end(r.run_dir, end)) for r in rs]),
             np.array([auc(r.run_dir) for r in rs]),
             np.array([h.get("accuracy", np.nan) for h in held]),
             np.array([h.get("spearman", np.nan) for h in held]),

@@ -83,14 +83,15 @@ def resolve(args):
         args = dataclasses.replace(args, **given)
     if "reward_batch" in names and args.reward_batch is None:
         args = dataclasses.replace(args, reward_batch=args.max_feedback // 10)
-    if args.replay_buffer_capacity is None:
+    if "replay_buffer_capacity" in names and args.replay_buffer_capacity is None:
         args = dataclasses.replace(args, replay_buffer_capacity=args.num_train_steps)
     return args
 
 
 def pretrain_end(args) -> int:
-    """The step at which state-entropy pre-training ends: the critic reset and PEBBLE's first feedback session."""
-    return args.num_seed_steps + args.num_unsup_steps
+    """The step at which state-entropy pre-training ends: the critic reset and PEBBLE's first feedback session (a
+    script without random seed steps, pref_ppo.py, pre-trains from step 0)."""
+    return getattr(args, "num_seed_steps", 0) + args.num_unsup_steps
 
 
 @dataclass
@@ -209,7 +210,7 @@ def validate(args, episode_length: int) -> None:
         raise ValueError("--track logs to Weights & Biases: pip install wandb (or drop --track)")
     if args.cudagraphs and not (args.compile and args.cuda and torch.cuda.is_available()):
         raise ValueError("--cudagraphs needs --compile and a CUDA device (--cuda, and a GPU torch can see)")
-    if not 0 < args.critic_tau <= 1 or not 0 <= args.discount <= 1:
+    if not 0 < getattr(args, "critic_tau", 1) <= 1 or not 0 <= args.discount <= 1:
         raise ValueError("--critic-tau must be in (0, 1] and --discount in [0, 1]")
     first = pretrain_end(args)
     if first >= args.num_train_steps:
@@ -218,12 +219,12 @@ def validate(args, episode_length: int) -> None:
             f"{what or 'num_seed_steps + num_unsup_steps'} = {first}{')' if what else ''} must come before "
             f"--num-train-steps {args.num_train_steps}"
         )
-    if args.replay_buffer_capacity < episode_length:
+    if "replay_buffer_capacity" in names and args.replay_buffer_capacity < episode_length:
         raise ValueError(
             f"--replay-buffer-capacity {args.replay_buffer_capacity} is smaller than one episode "
             f"({episode_length} steps)"
         )
-    if args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
+    if "num_seed_steps" in names and args.num_unsup_steps > 0 and args.num_seed_steps + 1 <= args.top_k:
         raise ValueError(f"--top-k {args.top_k} needs more than {args.top_k} stored states when pre-training starts")
     if isinstance(args, FeedbackArgs):
         validate_feedback(args, episode_length)

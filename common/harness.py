@@ -157,8 +157,8 @@ class Run:
     constructor checks every flag and plans the run directory; a finished run has `finished` set (its summary in
     `summary`) and nothing else to do."""
 
-    def __init__(self, args, script_file: str, validate_own=lambda args: None):
-        self.args, self.script = args, Path(script_file).name
+    def __init__(self, args, script_file: str, validate_own=lambda args: None, train_columns=TRAIN_COLUMNS):
+        self.args, self.script, self.train_columns = args, Path(script_file).name, train_columns
         self.variant = Path(script_file).stem + (f"_{args.tag}" if args.tag else "")
         self.feedback = getattr(args, "max_feedback", 0)  # sac_true_reward asks for none: runs/.../feedback0/
         try:
@@ -240,7 +240,7 @@ class Run:
             except ValueError as err:
                 self.fail(f"cannot resume: {err}")
             print(f"resuming {self.dir} at step {self.progress.step}", file=sys.stderr)
-        tables = dict(train=TRAIN_COLUMNS, eval=EVAL_COLUMNS)
+        tables = dict(train=self.train_columns, eval=EVAL_COLUMNS)
         if self.feedback:
             tables.update(sessions=SESSION_COLUMNS + (("inferred",) if args.feedback_mode == "king" else ()))
         resume = (self.saved["log_rows"], self.progress.step) if self.saved is not None else None
@@ -248,7 +248,7 @@ class Run:
             self.logger = RunLogger(self.dir, tables, resume, self.progress.elapsed, self.wandb_options())
         except ValueError as err:
             self.fail(str(err))
-        phases = dict(seed=args.num_seed_steps, pretrain=pretrain_end(args), train=args.num_train_steps)
+        phases = dict(seed=getattr(args, "num_seed_steps", 0), pretrain=pretrain_end(args), train=args.num_train_steps)
         self.console = Console(phases, self.progress.step, args.progress_every, self.feedback)
         self.stop = checkpoint.catch_stop_signals()  # the loop checks it at every step (checkpoint_if_due)
         return self.saved is not None
@@ -276,16 +276,17 @@ class Run:
         p = self.progress
         self.console.tick(p.step, p.last_eval, p.total_feedback)
 
-    def log_episode(self, update_means: dict, target_entropy: float, duration: float) -> None:
+    def log_episode(self, update_means: dict, target_entropy: Optional[float], duration: float) -> None:
         """The train.csv row of the episode that just ended (none for the episodes of random seed steps):
-        update_means are its SAC updates' mean metrics."""
+        update_means are its updates' mean metrics; target_entropy SAC's (None: no such column)."""
         p = self.progress
-        if p.step <= self.args.num_seed_steps:
+        if p.step <= getattr(self.args, "num_seed_steps", 0):
             return
         row = dict(update_means, step=p.step, episode=p.episode, episode_reward=float(p.episode_reward))
         row.update(true_episode_reward=p.true_episode_reward, total_feedback=p.total_feedback)
-        row.update(labeled_feedback=p.labeled_feedback, actor_target_entropy=target_entropy)
-        row.update(duration=duration, sps=p.episode_step / duration)
+        row.update(labeled_feedback=p.labeled_feedback, duration=duration, sps=p.episode_step / duration)
+        if target_entropy is not None:
+            row.update(actor_target_entropy=target_entropy)
         self.logger.log("train", row, p.step)
 
     def log_eval(self, mean: float, std: float, frames) -> None:
@@ -320,11 +321,12 @@ class Run:
         self.logger.tb.add_scalar("checkpoint/seconds", time.time() - t, self.progress.step)
         self.logger.tb.add_scalar("checkpoint/megabytes", size / 2**20, self.progress.step)
 
-    def checkpoint_if_due(self) -> None:
-        """At a step boundary: a checkpoint every checkpoint_every steps (the last step's is finish's); after a stop
-        signal a checkpoint, then exit with EXIT_PREEMPTED (the same command resumes)."""
-        step = self.progress.step
-        if not self.stop and (step % self.args.checkpoint_every or step >= self.args.num_train_steps):
+    def checkpoint_if_due(self, stride: int = 1) -> None:
+        """At a step boundary, `stride` steps after the last one: a checkpoint each time the step passes a multiple of
+        checkpoint_every (the last step's is finish's); after a stop signal a checkpoint, then exit with
+        EXIT_PREEMPTED (the same command resumes)."""
+        step, every = self.progress.step, self.args.checkpoint_every
+        if not self.stop and (step // every == (step - stride) // every or step >= self.args.num_train_steps):
             return
         self.save_checkpoint()
         if self.stop:

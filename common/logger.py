@@ -241,8 +241,8 @@ class Console:
         return text + (f" feedback={feedback}/{self.max_feedback}" if self.max_feedback else "")
 
     def tick(self, step: int, last_eval: float, feedback: int) -> None:
-        """Once per env step, after `step` steps."""
-        self.bar.update(1)
+        """After each env step (a vector of envs: after each of its steps), at `step` steps in all."""
+        self.bar.update(step - self.bar.n)
         now = time.time()
         if self.samples and now - self.samples[-1][0] < 1.0:
             return

@@ -5,8 +5,8 @@
         --seeds 1 2 3 4 5 --time 48:00:00 --gpus 1 > sweep.sbatch && sbatch sweep.sbatch
 
 Variants are named by their script's suffix (uniform, minmax_kmeans, fixed_centroids, extreme_disagreement,
-disagreement, entropy, kcenter; the rivals qpa, surf, rune) or sac_true_reward (no feedback: one cell per env and
-seed, whatever the budgets). Flags after `--` go to every run. `list` prints one line per cell: its log file, a tab,
+disagreement, entropy, kcenter; the rivals qpa, surf, rune), pref_ppo (BPref's PrefPPO) or sac_true_reward (no
+feedback: one cell per env and seed, whatever the budgets). Flags after `--` go to every run. `list` prints one line per cell: its log file, a tab,
 its shell command; `--skip-done` leaves out cells whose run directory holds DONE. scripts/run_seeds.sh runs these
 lines.
 `slurm` writes an sbatch array script with one task per cell (docs/sweeps.md).
@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 from common.rundir import DONE, run_dir_for  # noqa: E402
 
 EXIT_PREEMPTED = 75  # common.checkpoint.EXIT_PREEMPTED (not imported: that module imports torch)
-SAC = "sac_true_reward"
+SAC, PPO = "sac_true_reward", "pref_ppo"
 KNOWN = {
     "uniform",
     "minmax_kmeans",
@@ -37,6 +37,7 @@ KNOWN = {
     "surf",
     "rune",
     SAC,
+    PPO,
 }
 
 
@@ -57,7 +58,7 @@ def cells(envs, variants, budgets, seeds) -> list:
 
 
 def script(cell: Cell) -> str:
-    return f"{SAC}.py" if cell.variant == SAC else f"pebble_{cell.variant}.py"
+    return f"{cell.variant}.py" if cell.variant in (SAC, PPO) else f"pebble_{cell.variant}.py"
 
 
 def command(cell: Cell, output_dir: str, extra=()) -> list:

@@ -1,8 +1,8 @@
 """Applies the baseline's shared code to every variant: the inverse of tests/test_variant_structure.py.
 
 Edit pebble_uniform.py, then run this once: each pebble_<variant>.py becomes the baseline with its own module
-docstring and the inside of its own banner regions put back, and sac_true_reward.py gets the baseline's version of
-every top-level function and class the two share (its own Args, validate, main, ... stay).
+docstring and the inside of its own banner regions put back, and sac_true_reward.py and pref_ppo.py get the baseline's
+version of every top-level function and class they share with it (their own Args, main, ... stay: OWN).
 
     python scripts/sync_variants.py            # rewrite the variants (prints what changed)
     python scripts/sync_variants.py --check    # exit 1, naming them, if any variant is not in sync
@@ -18,7 +18,8 @@ BASELINE = "pebble_uniform.py"
 # each between '<name>: begin' and '<name>: end' banners
 REGIONS = ("VARIANT ARGS", "VARIANT: QUERY SELECTION", "VARIANT: REWARD LEARNING", "VARIANT: SAC BATCH")
 SAC = "sac_true_reward.py"
-SAC_OWN = {"Args", "main"}  # sac_true_reward.py's own top-level definitions (no feedback)
+# the scripts with a loop of their own, and their own top-level definitions of names the baseline also defines
+OWN = {SAC: {"Args", "main"}, "pref_ppo.py": {"Args", "main", "session_schedule"}}
 
 
 def docstring_end(lines: list, src: str) -> int:
@@ -58,12 +59,12 @@ def top_level(src: str) -> dict:
     return {n.name: (min([n.lineno] + [d.lineno for d in n.decorator_list]) - 1, n.end_lineno) for n in nodes}
 
 
-def synced_sac(base_src: str, sac_src: str) -> str:
-    """sac_true_reward.py with each top-level definition it shares with the baseline (but its own) replaced by the
-    baseline's."""
+def synced_sac(base_src: str, sac_src: str, script: str = SAC) -> str:
+    """A script of OWN (sac_true_reward.py by default) with each top-level definition it shares with the baseline
+    (but its own) replaced by the baseline's."""
     base, sac = base_src.splitlines(keepends=True), sac_src.splitlines(keepends=True)
     base_defs, sac_defs = top_level(base_src), top_level(sac_src)
-    shared = sorted((set(base_defs) & set(sac_defs)) - SAC_OWN, key=lambda n: -sac_defs[n][0])
+    shared = sorted((set(base_defs) & set(sac_defs)) - OWN[script], key=lambda n: -sac_defs[n][0])
     for name in shared:  # from the bottom up, so the earlier line numbers stay valid
         (s0, s1), (b0, b1) = sac_defs[name], base_defs[name]
         sac = sac[:s0] + base[b0:b1] + sac[s1:]
@@ -75,12 +76,13 @@ def main() -> int:
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if a variant is out of sync")
     args = parser.parse_args()
     base_src = (ROOT / BASELINE).read_text()
-    targets = [p for p in sorted(ROOT.glob("pebble_*.py")) if p.name != BASELINE] + [ROOT / SAC]
+    targets = [p for p in sorted(ROOT.glob("pebble_*.py")) if p.name != BASELINE] + [ROOT / name for name in OWN]
     stale = []
     for path in targets:
         src = path.read_text()
         try:
-            new = synced_sac(base_src, src) if path.name == SAC else synced_variant(base_src, src, path.name)
+            own = path.name in OWN
+            new = synced_sac(base_src, src, path.name) if own else synced_variant(base_src, src, path.name)
         except ValueError as err:
             print(f"{path.name}: {err}", file=sys.stderr)
             return 2

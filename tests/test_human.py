@@ -60,8 +60,8 @@ class Page:
 class HumanRun(Page):
     """A script (pebble_uniform.py by default) with --teacher human in a subprocess, and a client of its page."""
 
-    def __init__(self, out: Path, *flags, script: str = "pebble_uniform.py"):
-        cmd = [sys.executable, str(ROOT / script), "--seed", "7", *HUMAN_FLAGS, *flags]
+    def __init__(self, out: Path, *flags, script: str = "pebble_uniform.py", base=HUMAN_FLAGS):
+        cmd = [sys.executable, str(ROOT / script), "--seed", "7", *base, *flags]
         self.proc = subprocess.Popen(
             [*cmd, "--teacher", "human", "--output-dir", str(out)],
             cwd=ROOT,

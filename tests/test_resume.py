@@ -57,11 +57,11 @@ def interrupt(out, sig, after, once=None, cmd=None):
     return proc.returncode, err
 
 
-def assert_same_run(a, b):
+def assert_same_run(a, b, parts=("actor", "critic", "critic_target", "reward_model")):
     for name in ("train.csv", "eval.csv", "sessions.csv"):
         assert strip_timing(read_csv(a / name)) == strip_timing(read_csv(b / name)), name
     wa, wb = (torch.load(d / "model_final.pt") for d in (a, b))
-    for part in ("actor", "critic", "critic_target", "reward_model"):
+    for part in parts:
         assert all(torch.equal(wa[part][k], wb[part][k]) for k in wa[part]), part
     assert (
         json.loads((a / "DONE").read_text())["total_feedback"] == json.loads((b / "DONE").read_text())["total_feedback"]

@@ -97,6 +97,29 @@ def test_sac_true_reward_shares_the_baseline_code_verbatim():
         assert name in base and sac[name] == base[name], f"{name} drifted from pebble_uniform.py"
 
 
+# what pref_ppo.py shares with the baseline: the reward model, teacher, query pool, uniform selection, the feedback
+# session (with king-of-the-hill and the labeller) and the evaluation
+PPO_SHARED = {"knn_distance", "RunningStd", "reward_member", "RewardEnsemble", "preference_loss", "PreferenceBuffer"}
+PPO_SHARED |= {"train_reward_epoch", "QueryPool", "Queries", "sample_uniform", "chain_closure", "ask", "chain_pair"}
+PPO_SHARED |= {"label_capacity", "validate_selection", "select_queries", "reward_data", "train_reward"}
+PPO_SHARED |= {"feedback_session", "optimise", "evaluate"}
+
+
+def test_pref_ppo_shares_the_baseline_reward_learning_verbatim():
+    """pref_ppo.py has its own Args, schedule, PPO and main; everything else it has of the baseline is the baseline's
+    (and its selection region is uniform sampling's)."""
+    base, ppo = top_level_sources("pebble_uniform.py"), top_level_sources("pref_ppo.py")
+    shared = set(ppo) & set(base) - {"Args", "main", "session_schedule"}
+    assert shared == PPO_SHARED, sorted(shared ^ PPO_SHARED)
+    for name in sorted(shared):
+        assert ppo[name] == base[name], f"{name} drifted from pebble_uniform.py"
+    constants = ("QUERY_POOL_EPISODES", "REWARD_MINIBATCH", "REWARD_STOP_ACCURACY", "DROPOUT", "REWARD_HIDDEN")
+    src = {name: (ROOT / name).read_text().splitlines() for name in ("pebble_uniform.py", "pref_ppo.py")}
+    for constant in constants:
+        lines = [[line for line in src[name] if line.startswith(constant)] for name in src]
+        assert len(lines[0]) == 1 and lines[0] == lines[1], constant
+
+
 def sync_tool():
     spec = importlib.util.spec_from_file_location("sync_variants", ROOT / "scripts" / "sync_variants.py")
     module = importlib.util.module_from_spec(spec)
@@ -123,6 +146,11 @@ def test_the_sync_tool_carries_a_shared_change_and_keeps_the_variant_regions():
     new = tool.synced_sac(changed.replace("def adam(params", "def adam(params "), sac)
     assert "def adam(params " in new and new.count("def main(") == 1 and "snapshot_every" in new
     assert tool.synced_sac(base, new) == sac
+    ppo = (ROOT / "pref_ppo.py").read_text()
+    new = tool.synced_sac(base.replace("def optimise(opt", "def optimise(opt "), ppo, "pref_ppo.py")
+    assert (
+        "def optimise(opt " in new and "class PPO(Stateful)" in new and tool.synced_sac(base, new, "pref_ppo.py") == ppo
+    )
 
 
 @pytest.mark.parametrize("script", VARIANTS)
