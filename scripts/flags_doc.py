@@ -29,11 +29,11 @@ def docstrings(cls) -> dict:
     return found
 
 
-def default(field) -> str:
+def default(field, presets=()) -> str:
     from common.config import PRESETS, YAML_DEFAULTS
 
     value = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-    preset = field.name in YAML_DEFAULTS or any(field.name in v for v in PRESETS.values())
+    preset = field.name in YAML_DEFAULTS or any(field.name in v for v in PRESETS.values()) or field.name in presets
     if value is None:
         return "preset" if preset or field.name in ("reward_batch", "replay_buffer_capacity") else "none"
     if isinstance(value, bool):
@@ -46,11 +46,11 @@ def flag(name: str, field) -> str:
     return f"`--{dashed}` / `--no-{dashed}`" if field.type in (bool, "bool") else f"`--{dashed}`"
 
 
-def table(cls, names) -> list:
+def table(cls, names, presets=()) -> list:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     docs = {k: v for c in reversed(cls.__mro__) if dataclasses.is_dataclass(c) for k, v in docstrings(c).items()}
     rows = ["| flag | default | what it sets |", "|---|---|---|"]
-    rows += [f"| {flag(n, fields[n])} | {default(fields[n])} | {docs[n].replace('|', '/')} |" for n in names]
+    rows += [f"| {flag(n, fields[n])} | {default(fields[n], presets)} | {docs[n].replace('|', '/')} |" for n in names]
     return rows
 
 
@@ -73,6 +73,10 @@ def tables() -> str:
         cls = importlib.import_module(path.stem).Args
         own = [f.name for f in dataclasses.fields(cls) if f.name not in run + feedback + pebble or f.name == "ensemble"]
         out += [f"### {path.name}'s own", "", *table(cls, own), ""]
+    ppo = importlib.import_module("pref_ppo")
+    own = [f.name for f in dataclasses.fields(ppo.Args) if f.name not in run + feedback]
+    out += ["### pref_ppo.py's flags (besides the run's and who answers; docs/pref-ppo.md)", ""]
+    out += [*table(ppo.Args, own, {*ppo.PPO_DEFAULTS, *ppo.PPO_SCRIPTS}), ""]
     return "\n".join(out)
 
 

@@ -48,6 +48,6 @@ def test_the_flag_tables_name_every_flag_of_every_script():
     import importlib
 
     page = (ROOT / "docs" / "flags.md").read_text()
-    for path in [*ROOT.glob("pebble_*.py"), ROOT / "sac_true_reward.py"]:
+    for path in [*ROOT.glob("pebble_*.py"), ROOT / "sac_true_reward.py", ROOT / "pref_ppo.py"]:
         for field in dataclasses.fields(importlib.import_module(path.stem).Args):
             assert f"`--{field.name.replace('_', '-')}`" in page, f"{path.name}: --{field.name} not in docs/flags.md"
