@@ -226,7 +226,8 @@ class Scores(NamedTuple):
 
 def run_end(run_dir: Path, end: int) -> int:
     """The run's own last step (its config's num_train_steps; pref_ppo.py runs longer than PEBBLE), else `end`."""
-    return json.loads((run_dir / "config.json").read_text()).get("num_train_steps", end)
+    config = run_dir / "config.json"
+    return json.loads(config.read_text()).get("num_train_steps", end) if config.exists() else end
 
 
 def scores(runs: list, end: int, metrics: dict) -> dict:
