@@ -1,14 +1,16 @@
 """Breaks the code on purpose, one mutant at a time, and checks that a test fails on every one: PEBBLE's schedule
-in pebble_uniform.py against the timeline test (tests/test_timeline.py), and the mechanisms of QPA, SURF and RUNE
-against tests/test_rivals.py.
+in pebble_uniform.py against the timeline test (tests/test_timeline.py), the mechanisms of QPA, SURF and RUNE
+against tests/test_rivals.py, king-of-the-hill against tests/test_king.py, PrefPPO's PPO against
+tests/test_pref_ppo.py.
 
     python scripts/mutants.py            # all mutants (about 30 s each on 2 CPU cores; a rival's about 5 s)
     python scripts/mutants.py --list     # their names
     python scripts/mutants.py relabel_first_only eval_stochastic qpa_her_share_swapped
 
 Each mutant is a textual replacement in a copy of the script (the original is never touched); the test loads the
-copy through CLEANPEBBLE_TIMELINE_SCRIPT (a baseline mutant) or CLEANPEBBLE_RIVALS_DIR (a folder with copies of the
-three rivals, one of them mutated). Exit status 1 if any mutant survives.
+copy through CLEANPEBBLE_TIMELINE_SCRIPT (a baseline mutant), CLEANPEBBLE_RIVALS_DIR (a folder with copies of
+the three rivals, one of them mutated), CLEANPEBBLE_KING_SCRIPT or CLEANPEBBLE_PPO_SCRIPT. Exit status 1 if any
+mutant survives.
 """
 
 import argparse
@@ -314,8 +316,75 @@ def apply(source: str, name: str) -> str:
     return replaced(source, old, new, name, SCRIPT.name)
 
 
+# pref_ppo.py's PPO, schedule and presets broken: (what the break does, text, replacement), tested by
+# tests/test_pref_ppo.py's fast tests on the copy (CLEANPEBBLE_PPO_SCRIPT)
+PPO_MUTANTS = {
+    "ppo_gae_crosses_episodes": (
+        "GAE bootstraps across an episode's end",
+        "delta = self.reward[t] + gamma * (1 - next_start) * next_value - self.values[t]",
+        "delta = self.reward[t] + gamma * next_value - self.values[t]",
+    ),
+    "ppo_gae_no_lambda": (
+        "GAE without lambda (Monte Carlo advantages)",
+        "gae = delta + gamma * lam * (1 - next_start) * gae",
+        "gae = delta + gamma * (1 - next_start) * gae",
+    ),
+    "ppo_advantages_not_normalised": (
+        "advantages not normalised per minibatch",
+        "advantage = (adv[i] - adv[i].mean()) / (adv[i].std() + ADVANTAGE_EPSILON)",
+        "advantage = adv[i]",
+    ),
+    "ppo_surrogate_max": (
+        "the clipped surrogate takes the max, not the min",
+        "policy_loss = -torch.min(advantage * ratio, advantage * ratio.clamp(1 - clip, 1 + clip)).mean()",
+        "policy_loss = -torch.max(advantage * ratio, advantage * ratio.clamp(1 - clip, 1 + clip)).mean()",
+    ),
+    "ppo_gsde_std_not_squared": (
+        "gSDE's variance uses std, not std^2",
+        "variance = latent.detach().pow(2) @ self.log_std.exp().pow(2)",
+        "variance = latent.detach().pow(2) @ self.log_std.exp()",
+    ),
+    "ppo_obs_variance_no_cross_term": (
+        "the observations' running variance drops the mean-shift term",
+        "self.var = (self.var * self.count + b_var * b + delta**2 * self.count * b / n) / n",
+        "self.var = (self.var * self.count + b_var * b) / n",
+    ),
+    "ppo_obs_not_clipped": (
+        "normalised observations not clipped to [-10, 10]",
+        "return np.clip((x - self.mean) / np.sqrt(self.var + OBS_EPSILON), -OBS_CLIP, OBS_CLIP).astype(np.float32)",
+        "return ((x - self.mean) / np.sqrt(self.var + OBS_EPSILON)).astype(np.float32)",
+    ),
+    "ppo_session_at_the_last_step": (
+        "a feedback session at the run's last timestep",
+        "args.n_envs * episode_length, args.num_train_steps, args.n_envs",
+        "args.n_envs * episode_length, args.num_train_steps + 1, args.n_envs",
+    ),
+    "ppo_first_session_too_early": (
+        "the first session at the rollout boundary before pre-training ends",
+        "return -(-args.num_unsup_steps // rollout_length(args)) * rollout_length(args)",
+        "return args.num_unsup_steps // rollout_length(args) * rollout_length(args)",
+    ),
+    "ppo_presets_lose_to_argparse": (
+        "train_PrefPPO.py's argparse defaults override the env's script values",
+        "PPO_PRESETS.get(args.env, {}), scripts, PPO_DEFAULTS)",
+        "PPO_PRESETS.get(args.env, {}), PPO_DEFAULTS, scripts)",
+    ),
+    "ppo_evaluation_not_clipped": (
+        "the evaluation's mean action not clipped to [-1, 1]",
+        "return self.policy.distribution(x)[0][0].clamp(-1, 1).cpu().numpy()",
+        "return self.policy.distribution(x)[0][0].cpu().numpy()",
+    ),
+}
+PPO_SCRIPT = ROOT / "pref_ppo.py"
+
+
 def job(name: str, tmp: Path) -> tuple:
     """Writes the mutant's copies under tmp; returns the pytest arguments and environment that test it."""
+    if name in PPO_MUTANTS:
+        path = tmp / PPO_SCRIPT.name
+        _, old, new = PPO_MUTANTS[name]
+        path.write_text(replaced(PPO_SCRIPT.read_text(), old, new, name, PPO_SCRIPT.name))
+        return ["tests/test_pref_ppo.py", "-m", "not slow"], dict(CLEANPEBBLE_PPO_SCRIPT=str(path))
     if name in KING_MUTANTS:
         path = tmp / SCRIPT.name
         _, old, new = KING_MUTANTS[name]
@@ -337,7 +406,7 @@ def main() -> int:
     parser.add_argument("names", nargs="*", help="mutants to run (default: all)")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     opts = parser.parse_args()
-    what = {k: v[0] for table in (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS) for k, v in table.items()}
+    what = {k: v[0] for table in (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS) for k, v in table.items()}
     if opts.list:
         for name, text in what.items():
             print(f"{name:38s} {text}")

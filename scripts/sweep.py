@@ -6,9 +6,9 @@
 
 Variants are named by their script's suffix (uniform, minmax_kmeans, fixed_centroids, extreme_disagreement,
 disagreement, entropy, kcenter; the rivals qpa, surf, rune), pref_ppo (BPref's PrefPPO) or sac_true_reward (no
-feedback: one cell per env and seed, whatever the budgets). Flags after `--` go to every run. `list` prints one line per cell: its log file, a tab,
-its shell command; `--skip-done` leaves out cells whose run directory holds DONE. scripts/run_seeds.sh runs these
-lines.
+feedback: one cell per env and seed, whatever the budgets). Flags after `--` go to every run. `list` prints one
+line per cell: its log file, a tab, its shell command; `--skip-done` leaves out cells whose run directory holds DONE.
+scripts/run_seeds.sh runs these lines.
 `slurm` writes an sbatch array script with one task per cell (docs/sweeps.md).
 """
 

@@ -3,6 +3,8 @@ against hand computations; one-line errors; and, slow, a run killed twice that r
 labels it on the page, and king-of-the-hill feedback."""
 
 import dataclasses
+import importlib.util
+import os
 import signal
 import subprocess
 import sys
@@ -15,7 +17,12 @@ from conftest import ROOT, argv, read_csv
 from test_resume import assert_same_run, interrupt
 
 sys.path.insert(0, str(ROOT))
-import pref_ppo as pp  # noqa: E402
+# scripts/mutants.py tests a broken copy of the script through CLEANPEBBLE_PPO_SCRIPT
+_spec = importlib.util.spec_from_file_location(
+    "pref_ppo", os.environ.get("CLEANPEBBLE_PPO_SCRIPT", ROOT / "pref_ppo.py")
+)
+pp = sys.modules["pref_ppo"] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(pp)
 
 # six envs of 100-step rollouts: the first episodes end, and the first session is, at timestep 6000
 TINY = {"--n-envs": "6", "--n-steps": "100", "--num-unsup-steps": "6000", "--num-train-steps": "18000"}
@@ -123,6 +130,9 @@ def test_the_action_and_its_log_probability(sde):
         seen = torch.from_numpy(agent.obs_norm(obs[:1].numpy()))
         expected = agent.policy.mean(agent.policy.pi(seen))[0].clamp(-1, 1).numpy()
     assert np.allclose(agent.act(obs[0].numpy(), True), expected)
+    with torch.no_grad():
+        agent.policy.mean.weight.mul_(1e4)  # means far outside the action range: the evaluation clips them
+    assert np.abs(agent.act(obs[0].numpy(), True)).max() == 1.0
 
 
 def test_the_observation_normaliser_is_the_running_mean_and_variance_of_every_row():

@@ -170,6 +170,11 @@ def test_every_mutant_of_scripts_mutants_py_still_finds_its_text_once(tmp_path):
     spec = importlib.util.spec_from_file_location("mutants", ROOT / "scripts" / "mutants.py")
     mutants = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mutants)
-    for name in [*mutants.MUTANTS, *mutants.RIVAL_MUTANTS, *mutants.KING_MUTANTS]:
+    for name in [*mutants.MUTANTS, *mutants.RIVAL_MUTANTS, *mutants.KING_MUTANTS, *mutants.PPO_MUTANTS]:
         tests, _ = mutants.job(name, tmp_path)  # raises SystemExit naming the mutant if its text is not there once
-        assert tests[0] in ("tests/test_timeline.py", "tests/test_rivals.py", "tests/test_king.py")
+        assert tests[0] in (
+            "tests/test_timeline.py",
+            "tests/test_rivals.py",
+            "tests/test_king.py",
+            "tests/test_pref_ppo.py",
+        )
