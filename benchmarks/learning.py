@@ -1,15 +1,18 @@
-"""Does PEBBLE here learn? Scripts x seeds at a preset, side by side, then the figure and the table.
+"""Does PEBBLE here learn, and do the dissertation's claims hold in the RL loop? Arms x seeds at a preset, then
+rliable's statistics, the curves and the profiles.
 
-    python benchmarks/learning.py                       # walker_walk, --preset small, 4 scripts x 3 seeds + bf16
-    python benchmarks/learning.py --workers 1 --seeds 1 --variants uniform --no-bf16
+    python benchmarks/learning.py                                    # the default grid (GRID; docs/learning.md)
+    python benchmarks/learning.py --env walker_walk --arms uniform pref_ppo --seeds 1 2 --workers 2
+    python benchmarks/learning.py --report                           # the tables and figures of what has finished
 
-Runs every (variant, seed) cell with the scripts' own CLI in parallel workers of one thread each (never more
+Runs every (arm, seed) cell with the scripts' own CLI in parallel workers of one thread each (never more
 workers than cores), each writing its log to {output-dir}/logs/. Resumable: a rerun skips the cells whose run
-directory holds DONE, and an unfinished cell resumes from its checkpoint. With --bf16 (the default) pebble_uniform
-also runs in bf16 (--precision bf16 --tag bf16) on the same seeds. A random policy (uniform actions) is evaluated
-on the scripts' evaluation env seeds for the reference line. Then plots/compare.py writes the curves and its
-results table to --out, and this script adds summary.md there: the return at the middle and the end of the
-run (mean, IQM and per seed), the reward correlation of the last feedback session and the wall time of each run.
+directory holds DONE, and an unfinished cell resumes from its checkpoint. An arm is a sweep variant (scripts/sweep.py)
+or one of ARMS (a variant with other flags or a fraction of the budget). A random policy (uniform actions) is
+evaluated on the scripts' evaluation env seeds for the reference line. Then plots/compare.py writes the curves and
+its results table to --out/{env}, and this script adds summary.md there: rliable's IQM of the final return and of
+the AUC with CIs, the probability of improvement over uniform, claims (a) and (b) paired by seed, each run's reward
+model scored on the fixed-pool benchmark's held-out pairs, per-seed tables and the wall time; and profiles.png.
 """
 
 import argparse
