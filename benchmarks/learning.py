@@ -283,11 +283,13 @@ CLAIMS = {
 def summary(env: str, table: dict, random_returns: list, runs: list, missing: list, end: int, invocation: str):
     """summary.md of one task: the rliable table, both claims paired by seed, the two benchmarks' link, per-seed
     values and the cost."""
+    longer = sorted({f"{r.name} at {run_end(r.run_dir, end) // 1000}k" for r in runs if run_end(r.run_dir, end) != end})
+    at = f"{end // 1000}k steps" + (f" ({', '.join(longer)}: its own last step)" if longer else "")
     lines = [
         f"# {env}, --preset small",
         "",
         "IQM and mean: over seeds, with 95% stratified-bootstrap CIs (rliable, 2000 replications, seeded). "
-        f"Final: the evaluation at {end // 1000}k steps; AUC: the area under the evaluation curve as a mean return; "
+        f"Final: the evaluation at {at}; AUC: the area under the evaluation curve as a mean return; "
         "P(> uniform): rliable's probability of improvement over uniform. Held-out: the final reward model's "
         "preference accuracy on the fixed-pool benchmark's held-out pairs; Pearson: r_hat against the true reward "
         "over the query pool at the last session (sessions.csv).",
