@@ -836,9 +836,11 @@ TRAIN_COLUMNS += ("clip_range", "batch_reward", "duration", "sps")
 
 def main(args: Args) -> dict:
     args = resolve(args)
-    run = Run(
-        args, __file__, lambda a: validate_ppo(a, DMCEnv(a.env, a.seed).episode_length), train_columns=TRAIN_COLUMNS
-    )
+    run = Run(args, __file__, train_columns=TRAIN_COLUMNS)  # the shared flags checked (one-line errors)
+    try:
+        validate_ppo(args, run.env.episode_length)  # PrefPPO's own, on the env Run made: before anything runs
+    except ValueError as err:
+        run.fail(str(err))
     if run.finished:
         return run.summary
     rngs = seed_everything(args.seed, args.torch_deterministic, args.num_threads)
