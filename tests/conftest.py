@@ -1,4 +1,7 @@
 import csv
+import fcntl
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +10,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+# Every test, and every script a test starts, computes on one thread: `pytest -n auto` (the README's command, through
+# pytest-xdist) runs one test per core, so the cores are filled without being oversubscribed, and runs compared
+# with each other (a resumed run against an uninterrupted one, a Slurm task against small_runs) use the same
+# arithmetic whichever worker made them. Set before any test module imports torch.
+os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 # The documented small flag set (README, 'Quick check'): seed steps, pre-training, three feedback sessions
 # (steps 1500, 2000, 2500) and evaluations at 1000, 2000, 3000, in well under a minute on 2 CPU cores.
@@ -73,10 +82,26 @@ def read_csv(path: Path) -> list:
 
 @pytest.fixture(scope="session")
 def small_runs(tmp_path_factory) -> list:
-    """Two identical small runs of the baseline (for the end-to-end and determinism tests)."""
-    dirs = []
+    """Two identical small runs of the baseline (for the end-to-end and determinism tests), made once per session:
+    under pytest-xdist the first worker that needs them makes them, under a lock, in the session's shared temporary
+    folder, and the others read them (the tests only read them)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return make_small_runs(tmp_path_factory.getbasetemp() / "small_runs")
+    shared = tmp_path_factory.getbasetemp().parent  # this session's folder, above each worker's own
+    with open(shared / "small_runs.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return make_small_runs(shared / "small_runs")
+
+
+def make_small_runs(root: Path) -> list:
+    """The two runs under root, unless a finished copy is there already (root/complete)."""
+    dirs = [root / f"small{i}" / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7" for i in range(2)]
+    if (root / "complete").exists():
+        return dirs
+    shutil.rmtree(root, ignore_errors=True)  # a copy cut short by a failure
     for i in range(2):
-        out = tmp_path_factory.mktemp(f"small{i}")
+        out = root / f"small{i}"
+        out.mkdir(parents=True)
         progress = ["--progress-every", "0"] if i == 0 else []  # not part of the run's identity: same run either way
         proc = run_script(
             "pebble_uniform.py",
@@ -90,5 +115,5 @@ def small_runs(tmp_path_factory) -> list:
             str(out),
         )
         (out / "stdout.txt").write_text(proc.stdout)
-        dirs.append(out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7")
+    (root / "complete").touch()
     return dirs

@@ -164,12 +164,16 @@ def test_quick_mode_end_to_end(tmp_path):
     out = tmp_path / "out"
     quick = [sys.executable, str(ROOT / "benchmarks" / "feedback_efficiency.py"), "--quick"]
     quick += ["--data", str(tmp_path / "data")]  # a grid of the quick pools, into the --out given after it
-    command = [*quick, "--out", str(out)]
+    # three arms, not the 11 of the default grid (test_default_grid_runs_every_arm_... pins that one): a claims arm
+    # with uniform, and one that is not in the claims (no cells at 40)
+    grid_arms = ["uniform", "disagreement", "minmax_kmeans_literal"]
+    command = [*quick, "--arms", *grid_arms, "--out", str(out)]
     proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    claims_arms = [arm for arm in fe.DEFAULT_ARMS if fe.in_claims(arm)]  # also at 40 labels: the first 2 of 5 sessions
+    claims_arms = [arm for arm in grid_arms if fe.in_claims(arm)]  # also at 40 labels: the first 2 of 5 sessions
+    assert claims_arms == ["uniform", "minmax_kmeans_literal"]
     csvs = sorted((out / "walker_walk").glob("*.csv"))
-    assert len(csvs) == (len(fe.DEFAULT_ARMS) + len(claims_arms)) * 2
+    assert len(csvs) == (len(grid_arms) + len(claims_arms)) * 2
     assert all(len(p.read_text().splitlines()) == (3 if "feedback40_" in p.name else 6) for p in csvs)  # sessions of 20
     assert f"{len(claims_arms) * 2} the first sessions of a larger budget's cell" in proc.stderr
     assert " 40 seed " not in proc.stderr  # those cells were not run again
@@ -185,7 +189,7 @@ def test_quick_mode_end_to_end(tmp_path):
     assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in table
     rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
     rows = [r for r in rows if r[1] in ("40", "100")]  # the per-arm tables, not the claims
-    assert [r[0] for r in rows] == ["| " + s for s in claims_arms + fe.DEFAULT_ARMS]
+    assert [r[0] for r in rows] == ["| " + s for s in claims_arms + grid_arms]
     for r in rows:  # paired deltas vs uniform at the same budget
         assert r[5] == "-" if r[0] == "| uniform" else r[5].startswith(("+", "-0")), r
     assert all(float(r[10]) > 0 for r in rows)  # return gap of the chosen pairs

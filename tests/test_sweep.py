@@ -155,7 +155,7 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
             "--output-dir",
             str(out),
             "--cpus",
-            str(os.cpu_count()),
+            "1",  # one thread a task (as small_runs), so the two tasks run side by side on the node's cores
             "--mem",
             "1G",
             "--time",
