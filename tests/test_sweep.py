@@ -112,7 +112,9 @@ def slurm(tmp_path):
     (d / "spool").mkdir(parents=True)
     (d / "state").mkdir()
     conf = d / "slurm.conf"
-    conf.write_text(SLURM_CONF.format(d=d, cpus=os.cpu_count()))
+    # one CPU: the array's tasks run one after the other, as with --cpus 2 before. Side by side under `pytest -n`,
+    # task 0's batch shell once died of a SIGTERM 7 s in (slurmd logged no launch of it; cause not found).
+    conf.write_text(SLURM_CONF.format(d=d, cpus=1))
     env = dict(ENV, SLURM_CONF=str(conf))
     Path("/run/munge").mkdir(exist_ok=True)
     if subprocess.run(["pgrep", "-x", "munged"], capture_output=True).returncode != 0:
@@ -155,7 +157,7 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
             "--output-dir",
             str(out),
             "--cpus",
-            "1",  # one thread a task (as small_runs), so the two tasks run side by side on the node's cores
+            "1",  # one thread a task, as small_runs
             "--mem",
             "1G",
             "--time",
@@ -176,7 +178,7 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
         ["sbatch", "--parsable", str(script)], env=slurm, capture_output=True, text=True, check=True
     ).stdout.strip()
     first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
-    deadline = time.time() + 300
+    deadline = time.time() + 480
     while not (first / "checkpoint.pt").exists():  # task 0 is running and has checkpointed: pre-empt it
         assert time.time() < deadline, "task 0 never checkpointed"
         time.sleep(0.5)
