@@ -85,9 +85,9 @@ def small_runs(tmp_path_factory) -> list:
     """Two identical small runs of the baseline (for the end-to-end and determinism tests), made once per session:
     under pytest-xdist the first worker that needs them makes them, under a lock, in the session's shared temporary
     folder, and the others read them (the tests only read them)."""
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        return make_small_runs(tmp_path_factory.getbasetemp() / "small_runs")
-    shared = tmp_path_factory.getbasetemp().parent  # this session's folder, above each worker's own
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent  # this session's folder, above each worker's own
     with open(shared / "small_runs.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         return make_small_runs(shared / "small_runs")
