@@ -7,7 +7,8 @@ rliable's statistics, the curves and the profiles.
 
 Runs every (arm, seed) cell with the scripts' own CLI in parallel workers of one thread each (never more
 workers than cores), each writing its log to {output-dir}/logs/. Resumable: a rerun skips the cells whose run
-directory holds DONE, and an unfinished cell resumes from its checkpoint. An arm is a sweep variant (scripts/sweep.py)
+directory holds DONE, and an unfinished cell resumes from its checkpoint. Each finished run's small files and its
+reward model's held-out scores are kept in --archive (committed), so a report, and the skip, need only the archive. An arm is a sweep variant (scripts/sweep.py)
 or one of ARMS (a variant with other flags or a fraction of the budget). A random policy (uniform actions) is
 evaluated on the scripts' evaluation env seeds for the reference line. Then plots/compare.py writes the curves and
 its results table to --out/{env}, and this script adds summary.md there: rliable's IQM of the final return and of
@@ -20,10 +21,13 @@ import csv
 import json
 import os
 import shlex
+import shutil
 import subprocess
+import threading
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
 from pathlib import Path
 from typing import NamedTuple
 
@@ -89,6 +93,13 @@ class Planned(NamedTuple):
     command: list
     run_dir: Path
     log: Path
+    kept: Path = None  # its archived copy (--archive): the small files, committed, that a report reads
+
+
+# What the archive keeps of a finished run (kilobytes; DONE last, so a copy cut short is not finished), and the
+# held-out scores of its final reward model (model_final.pt is megabytes and stays behind).
+KEPT = ("config.json", "eval.csv", "sessions.csv", DONE)
+HELDOUT = "heldout.json"
 
 
 def tasks(opts) -> dict:
@@ -111,7 +122,8 @@ def planned(opts) -> list:
                 extra = base + list(a.extra)
                 run_dir = sweep.run_dir(cell, opts.output_dir, extra)
                 log = Path(opts.output_dir) / "logs" / f"{env}_{name}_seed{cell.seed}.log"
-                out.append(Planned(cell, name, sweep.command(cell, opts.output_dir, extra), run_dir, log))
+                kept = opts.archive / run_dir.relative_to(opts.output_dir) if opts.archive else None
+                out.append(Planned(cell, name, sweep.command(cell, opts.output_dir, extra), run_dir, log, kept))
     return sorted(out, key=lambda r: r.cell.seed)  # stable: within a seed, the tasks and arms keep their order
 
 
@@ -154,7 +166,29 @@ def last_session(run_dir: Path) -> dict:
     return rows[-1] if rows else {}
 
 
+def finished(run: Planned) -> Planned:
+    """The run as its report reads it: its run directory if it holds DONE, else its archived copy if that does
+    (a fresh clone); None if neither (not finished)."""
+    if (run.run_dir / DONE).exists():
+        return run
+    if run.kept is not None and (run.kept / DONE).exists():
+        return run._replace(run_dir=run.kept)
+    return None
+
+
+def archive(run: Planned, scores: dict) -> None:
+    """Copies a finished run's small files and its held-out scores to its archived copy, once."""
+    if run.kept is None or run.kept == run.run_dir or (run.kept / DONE).exists():
+        return
+    run.kept.mkdir(parents=True, exist_ok=True)
+    (run.kept / HELDOUT).write_text(json.dumps(scores, indent=1) + "\n")
+    for name in KEPT:
+        if (run.run_dir / name).exists():
+            shutil.copyfile(run.run_dir / name, run.kept / name)
+
+
 # ---------------------------------------------------------------------------------------------- held-out reward
+@lru_cache(maxsize=None)
 def heldout_set(env: str, data_root: Path, pairs: int) -> tuple:
     """The fixed-pool benchmark's held-out segment pairs for env (its pool, made once and cached under data_root:
     the same pairs its selectors are scored on) and the pool's (obs_dim, act_dim)."""
@@ -213,6 +247,17 @@ def heldout(run: Planned, test, dim: int) -> dict:
     if run.cell.variant == sweep.PPO:
         test = seen_by_pref_ppo(run.run_dir, test)
     return fe.metrics(reward_model(run.run_dir, sweep.script(run.cell), dim), test)
+
+
+def reward_scores(run: Planned, opts) -> dict:
+    """A finished run's held-out scores: its archived ones (heldout.json), else computed from model_final.pt on
+    the task's held-out pairs (the pool made once if missing); {} where it has no reward model."""
+    saved = run.run_dir / HELDOUT
+    if saved.exists():
+        return json.loads(saved.read_text())
+    if run.cell.variant == sweep.SAC or not (run.run_dir / "model_final.pt").exists():
+        return {}
+    return {k: float(v) for k, v in heldout(run, *heldout_set(run.cell.env, opts.data, opts.test_pairs)).items()}
 
 
 # ---------------------------------------------------------------------------------------------- report
@@ -412,6 +457,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="the fixed-pool benchmark's pools (made here once if missing): the held-out pairs",
     )
     p.add_argument("--test-pairs", type=int, default=1000, help="held-out pairs (the fixed-pool benchmark's 1000)")
+    p.add_argument(
+        "--archive",
+        type=Path,
+        default=ROOT / "docs" / "learning" / "runs",
+        help="where each finished run's small files and held-out scores are kept (committed: a report reads a "
+        "run from there when its run directory is gone, and a kept run is not run again); '' for none",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     p.add_argument(
         "--report",
@@ -420,6 +472,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     p.add_argument("flags", nargs="*", help="after --: flags for every run")
     opts = p.parse_args(argv)
+    opts.archive = opts.archive if str(opts.archive) not in ("", ".") else None
     if opts.workers < 1:
         p.error("--workers must be >= 1")
     unknown = sorted({arm(a).variant for a in opts.arms or []} - sweep.KNOWN)
@@ -431,7 +484,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     opts = parse_args(argv)
     runs = planned(opts)
-    todo = [r for r in runs if not (r.run_dir / DONE).exists()]
+    todo = [r for r in runs if finished(r) is None]
     invocation = shlex.join(["python", "benchmarks/learning.py", *(sys.argv[1:] if argv is None else argv)])
     print(f"{len(runs)} runs, {len(runs) - len(todo)} already finished, {len(todo)} to run in {opts.workers} workers")
     if opts.dry_run:
@@ -440,8 +493,17 @@ def main(argv=None) -> int:
         return 0
     start = time.time()
     if not opts.report:
+        lock = threading.Lock()  # one pool made, one archive written at a time
+
+        def run_and_keep(r: Planned) -> int:
+            code = run_one(r.command, r.log)
+            if code == 0:
+                with lock:
+                    archive(r, reward_scores(r, opts))
+            return code
+
         with ThreadPoolExecutor(opts.workers) as pool:
-            codes = list(pool.map(lambda r: run_one(r.command, r.log), todo))
+            codes = list(pool.map(run_and_keep, todo))
         failed = [(r.log, c) for r, c in zip(todo, codes) if c != 0]
         for log, code in failed:
             print(f"failed (exit {code}): see {log}", file=sys.stderr)
@@ -449,19 +511,19 @@ def main(argv=None) -> int:
             return 1
         todo = []
     wall = None if opts.report else time.time() - start
-    finished = [r for r in runs if r not in todo]
-    if not finished:
+    done = [finished(r) for r in runs if r not in todo]
+    if not done:
         print("no finished run to report", file=sys.stderr)
         return 1
     opts.out.mkdir(parents=True, exist_ok=True)
     for env, (_, seeds) in tasks(opts).items():
-        done = [r for r in finished if r.cell.env == env]
-        if done:
-            report_task(opts, env, seeds, done, [r for r in todo if r.cell.env == env], wall, invocation)
+        ran = [r for r in done if r.cell.env == env]
+        if ran:
+            report_task(opts, env, seeds, ran, [r for r in todo if r.cell.env == env], wall, invocation)
     return 0
 
 
-def report_task(opts, env, seeds, finished, todo, wall, invocation):
+def report_task(opts, env, seeds, ran, todo, wall, invocation):
     args = resolved(env, opts.preset)
     out = opts.out / env
     out.mkdir(parents=True, exist_ok=True)
@@ -472,18 +534,17 @@ def report_task(opts, env, seeds, finished, todo, wall, invocation):
         w.writerow(["env", "label", "step", "return"])
         mean = sum(random_returns) / len(random_returns)
         w.writerows([[env, "random policy", 0, mean], [env, "random policy", args.num_train_steps, mean]])
-    compare = [sys.executable, str(ROOT / "plots" / "compare.py"), *[str(r.run_dir) for r in finished]]
+    compare = [sys.executable, str(ROOT / "plots" / "compare.py"), *[str(r.run_dir) for r in ran]]
     compare += ["--out", str(out), "--per-seed", "--band", "ci95", "--last-k", "1", "--reference", str(reference)]
     subprocess.run(compare, cwd=ROOT, check=True)
-    metrics = {}
-    if any((r.run_dir / "model_final.pt").exists() and r.cell.variant != sweep.SAC for r in finished):
-        test, dim = heldout_set(env, opts.data, opts.test_pairs)
-        metrics = {r.run_dir: heldout(r, test, dim) for r in finished}
-    table = scores(finished, args.num_train_steps, metrics)
+    metrics = {r.run_dir: reward_scores(r, opts) for r in ran}
+    for r in ran:
+        archive(r, metrics[r.run_dir])  # the runs finished before the archive was (or elsewhere)
+    table = scores(ran, args.num_train_steps, metrics)
     missing = [f"{r.name} seed {r.cell.seed}" for r in todo]
-    text = summary(env, table, random_returns, finished, missing, args.num_train_steps, invocation)
+    text = summary(env, table, random_returns, ran, missing, args.num_train_steps, invocation)
     (out / "summary.md").write_text(text + ("" if wall is None else f"\nThis invocation took {wall / 60:.1f} min.\n"))
-    colours = {r.name: colour(r.run_dir.parts[-3]) for r in finished}  # as compare.py colours the curves
+    colours = {r.name: colour(r.run_dir.parts[-3]) for r in ran}  # as compare.py colours the curves
     profiles_figure(env, table, colours, out / "profiles")
     print(f"wrote {out / 'summary.md'}, the curves and the profiles in {out}")
 

@@ -119,6 +119,8 @@ def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, c
         str(tmp_path / "out"),
         "--data",
         str(tmp_path / "data"),
+        "--archive",
+        str(tmp_path / "kept"),
     ]
     runs = learning.planned(parse(*argv))
     fake_run(runs[0][3], [50, 60, 70, 80, 90, 100], 0.5)
@@ -163,3 +165,67 @@ def test_heldout_scores_the_runs_own_final_reward_model(small_runs):
     assert fe.metrics(fresh, fe.test_pairs(data, 10, 300))["accuracy"] < 0.9
     sac = run._replace(cell=run.cell._replace(variant="sac_true_reward"))
     assert learning.heldout(sac, None, obs_dim + act_dim) == {}
+
+
+def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_path, small_runs, monkeypatch):
+    import shutil
+
+    import feedback_efficiency as fe
+
+    argv = ["--env", "walker_walk", "--arms", "uniform", "sac_true_reward", "--seeds", "7", "--random-episodes", "1"]
+    argv += [
+        "--output-dir",
+        str(tmp_path / "runs"),
+        "--archive",
+        str(tmp_path / "kept"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    uniform, sac = learning.planned(parse(*argv))
+    shutil.copytree(small_runs[0], uniform.run_dir)  # a real run: its reward model gets scored
+    fake_run(sac.run_dir, [0, 100, 200, 300, 400, 500])
+    inputs = np.random.default_rng(0).normal(size=(12, 60, 30)).astype(np.float32)
+    data = dict(inputs=inputs, rewards=inputs[..., 0], obs_dim=24, act_dim=6)
+    monkeypatch.setattr(learning, "heldout_set", lambda *_: (fe.test_pairs(data, 10, 300), 30))
+    assert learning.main([*argv, "--report"]) == 0
+    text = (tmp_path / "out" / "walker_walk" / "summary.md").read_text()
+    expected = learning.heldout(uniform, fe.test_pairs(data, 10, 300), 30)
+    kept = json.loads((uniform.kept / learning.HELDOUT).read_text())
+    assert kept == {k: float(v) for k, v in expected.items()}
+    assert f"{kept['accuracy']:.3f} [" in text and json.loads((sac.kept / learning.HELDOUT).read_text()) == {}
+    assert sorted(p.name for p in uniform.kept.iterdir()) == sorted([*learning.KEPT, learning.HELDOUT])
+
+    shutil.rmtree(tmp_path / "runs")  # a fresh clone: only the archive is left, and it is enough
+    monkeypatch.setattr(learning, "heldout_set", None)  # the kept scores are read, not computed again
+    assert learning.main([*argv, "--report"]) == 0
+    assert (tmp_path / "out" / "walker_walk" / "summary.md").read_text() == text
+    assert learning.main([*argv, "--dry-run"]) == 0
+    (sac.kept / "DONE").unlink()  # a copy cut short before its DONE is not a finished run
+    assert [r.name for r in learning.planned(parse(*argv)) if learning.finished(r) is None] == ["sac_true_reward"]
+
+
+def test_the_grid_archives_each_run_as_it_finishes(tmp_path, monkeypatch):
+    argv = ["--env", "walker_walk", "--arms", "sac_true_reward", "--seeds", "1", "2", "--random-episodes", "1"]
+    argv += [
+        "--output-dir",
+        str(tmp_path / "runs"),
+        "--archive",
+        str(tmp_path / "kept"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    ran = []
+
+    def run_one(command, log):  # a run: writes its directory, then fails for seed 2
+        run = next(r for r in learning.planned(parse(*argv)) if r.command == command)
+        ran.append(run.cell.seed)
+        fake_run(run.run_dir, [0, 100, 200, 300, 400, 500])
+        return 0 if run.cell.seed == 1 else 1
+
+    monkeypatch.setattr(learning, "run_one", run_one)
+    assert learning.main(argv) == 1
+    first, second = learning.planned(parse(*argv))
+    assert ran == [1, 2] and (first.kept / "DONE").exists() and not second.kept.exists()
+    kept = sorted(p.name for p in first.kept.iterdir())  # SAC on the true reward: no sessions, no reward model
+    assert kept == sorted(["DONE", "eval.csv", learning.HELDOUT])
+    assert (first.kept / "eval.csv").read_bytes() == (first.run_dir / "eval.csv").read_bytes()
