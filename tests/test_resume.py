@@ -41,15 +41,17 @@ def stamp(path):
     return st.st_ino, st.st_mtime_ns
 
 
-def interrupt(out, sig, after, once=None, cmd=None):
+def interrupt(out, sig, after, once=None, cmd=None, until=None):
     """Starts the run (`cmd`, by default the baseline's `command`) and, once it has (re)written the file `once` (by
     default train.csv, which a run opens, and a resumed run rewrites, just before it catches stop signals: a loaded
-    machine takes seconds to import), waits `after` seconds and sends `sig`; returns the exit status and stderr."""
+    machine takes seconds to import), or once `until()` is true, waits `after` seconds and sends `sig`; returns the
+    exit status and stderr."""
     once = once or out.joinpath(*RUN, "train.csv")
     before = stamp(once)
+    ready = until or (lambda: stamp(once) != before)
     proc = subprocess.Popen(cmd or command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
-    while stamp(once) == before and proc.poll() is None and time.time() < deadline:
+    while not ready() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     time.sleep(after)
     proc.send_signal(sig)

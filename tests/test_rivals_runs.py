@@ -1,6 +1,8 @@
-"""QPA, SURF and RUNE end to end: the small flag set runs, a run killed and resumed ends bit for bit as the
-uninterrupted one, and a person labels every session over the labelling page (SURF shows the middle steps)."""
+"""QPA, SURF and RUNE end to end: the small flag set runs, a run stopped and resumed ends bit for bit as the
+uninterrupted one, and a person labels every session over the labelling page where a rival shows the labeller
+something else than the baseline does (SURF: the middle steps of its widened segments)."""
 
+import re
 import signal
 import subprocess
 import sys
@@ -30,26 +32,48 @@ def run_dir(script: str, out):
     return out / "walker_walk" / script[:-3] / "feedback30" / "seed7"
 
 
-def stopped(script: str, out, sig, after: float) -> tuple:
-    """test_resume.interrupt for a rival: `sig` `after` seconds once the run has (re)opened its train.csv."""
-    return interrupt(out, sig, after, once=run_dir(script, out) / "train.csv", cmd=command(script, out))
+def stopped_after_the_first_session(script: str, out) -> tuple:
+    """test_resume.interrupt for a rival: a SIGTERM once the first session has written sessions.csv (step 1500),
+    so the checkpoint holds the rival's state after a session and the resumed run makes the second one."""
+    sessions = run_dir(script, out) / "sessions.csv"  # written from the start: its header, then a row a session
+    first = lambda: sessions.exists() and len(sessions.read_text().splitlines()) > 1  # noqa: E731
+    return interrupt(out, signal.SIGTERM, 0.2, cmd=command(script, out), until=first)
+
+
+def ask_call(script: str) -> str:
+    """The line of the script's feedback session that hands the queries to the labeller (the teacher or a person)."""
+    (line,) = re.findall(r"^ +sa1, sa2, labels, inferred = ask\(.*$", (ROOT / script).read_text(), re.M)
+    return line.strip()
+
+
+# The rivals whose session shows the labeller other segments than the baseline's does. The page and the labeller are
+# shared code (tests/test_variant_structure.py), so a rival that calls them as the baseline does is the baseline's
+# labelling path, which tests/test_human.py runs over HTTP; the others get a page test of their own here.
+OWN_LABELLING = [s for s in RIVALS if ask_call(s) != ask_call("pebble_uniform.py")]
+
+
+def test_only_surf_shows_the_labeller_other_segments_than_its_queries():
+    assert OWN_LABELLING == ["pebble_surf.py"] and "ask(queries, shown," in ask_call("pebble_surf.py")
 
 
 @pytest.mark.parametrize("script", list(RIVALS))
-def test_a_rival_killed_twice_and_resumed_ends_as_the_uninterrupted_run(script, tmp_path):
+def test_a_rival_stopped_and_resumed_ends_as_the_uninterrupted_run(script, tmp_path):
+    """A SIGTERM between the two sessions, then a resume: the rival's own state (QPA's, SURF's, RUNE's) travels
+    in the checkpoint. Recovery after a SIGKILL from the periodic checkpoint is the harness's, shared
+    line for line, and is tested on the baseline (tests/test_resume.py)."""
     whole = subprocess.run(command(script, tmp_path / "whole"), cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert whole.returncode == 0, whole.stderr[-3000:]
     assert [int(r["step"]) for r in read_csv(run_dir(script, tmp_path / "whole") / "sessions.csv")] == [1500, 2000]
-    status, err = stopped(script, tmp_path / "cut", signal.SIGTERM, 3.0)
+    status, err = stopped_after_the_first_session(script, tmp_path / "cut")
     assert status == 75 and "checkpoint written" in err, err[-3000:]
-    status, err = stopped(script, tmp_path / "cut", signal.SIGKILL, 4.0)
-    assert status == -signal.SIGKILL and "resuming" in err, (status, err[-3000:])
+    cut = read_csv(run_dir(script, tmp_path / "cut") / "sessions.csv")
+    assert [int(r["step"]) for r in cut] == [1500], cut  # stopped between the sessions
     last = subprocess.run(command(script, tmp_path / "cut"), cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert last.returncode == 0 and "resuming" in last.stderr, last.stderr[-3000:]
     assert_same_run(run_dir(script, tmp_path / "cut"), run_dir(script, tmp_path / "whole"))
 
 
-@pytest.mark.parametrize("script", list(RIVALS))
+@pytest.mark.parametrize("script", OWN_LABELLING)
 def test_a_person_labels_a_rival_over_the_page(script, tmp_path):
     flags = argv(RIVALS[script])
     run = HumanRun(tmp_path, *flags, script=script)
