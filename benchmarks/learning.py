@@ -460,7 +460,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--archive",
         type=Path,
-        default=ROOT / "docs" / "learning" / "runs",
+        default=ROOT / "docs" / "learning" / "archive",
         help="where each finished run's small files and held-out scores are kept (committed: a report reads a "
         "run from there when its run directory is gone, and a kept run is not run again); '' for none",
     )
