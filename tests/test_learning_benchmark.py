@@ -229,3 +229,13 @@ def test_the_grid_archives_each_run_as_it_finishes(tmp_path, monkeypatch):
     kept = sorted(p.name for p in first.kept.iterdir())  # SAC on the true reward: no sessions, no reward model
     assert kept == sorted(["DONE", "eval.csv", learning.HELDOUT])
     assert (first.kept / "eval.csv").read_bytes() == (first.run_dir / "eval.csv").read_bytes()
+
+
+def test_the_default_archive_is_a_folder_git_keeps():
+    import subprocess
+
+    where = parse().archive / "walker_walk" / "pebble_uniform" / "feedback180" / "seed1" / "eval.csv"
+    check = subprocess.run(["git", "check-ignore", "-q", str(where)], cwd=ROOT, capture_output=True)
+    if check.returncode == 128:
+        pytest.skip("not a git checkout")
+    assert check.returncode == 1, f"{where} is git-ignored: a run kept there would be lost with the machine"
