@@ -167,13 +167,10 @@ def test_heldout_scores_the_runs_own_final_reward_model(small_runs):
     assert learning.heldout(sac, None, obs_dim + act_dim) == {}
 
 
-def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_path, small_runs, monkeypatch):
-    import shutil
-
-    import feedback_efficiency as fe
-
-    argv = ["--env", "walker_walk", "--arms", "uniform", "sac_true_reward", "--seeds", "7", "--random-episodes", "1"]
-    argv += [
+def kept_argv(tmp_path, arms: list, seeds: list) -> list:
+    """walker_walk's arms and seeds, with the runs, the archive and the report in tmp_path."""
+    argv = ["--env", "walker_walk", "--arms", *arms, "--seeds", *map(str, seeds), "--random-episodes", "1"]
+    return argv + [
         "--output-dir",
         str(tmp_path / "runs"),
         "--archive",
@@ -181,6 +178,14 @@ def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_pa
         "--out",
         str(tmp_path / "out"),
     ]
+
+
+def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_path, small_runs, monkeypatch, capsys):
+    import shutil
+
+    import feedback_efficiency as fe
+
+    argv = kept_argv(tmp_path, ["uniform", "sac_true_reward"], [7])
     uniform, sac = learning.planned(parse(*argv))
     shutil.copytree(small_runs[0], uniform.run_dir)  # a real run: its reward model gets scored
     fake_run(sac.run_dir, [0, 100, 200, 300, 400, 500])
@@ -199,21 +204,16 @@ def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_pa
     monkeypatch.setattr(learning, "heldout_set", None)  # the kept scores are read, not computed again
     assert learning.main([*argv, "--report"]) == 0
     assert (tmp_path / "out" / "walker_walk" / "summary.md").read_text() == text
-    assert learning.main([*argv, "--dry-run"]) == 0
+    capsys.readouterr()
+    assert (
+        learning.main([*argv, "--dry-run"]) == 0 and "2 runs, 2 already finished, 0 to run" in capsys.readouterr().out
+    )
     (sac.kept / "DONE").unlink()  # a copy cut short before its DONE is not a finished run
     assert [r.name for r in learning.planned(parse(*argv)) if learning.finished(r) is None] == ["sac_true_reward"]
 
 
 def test_the_grid_archives_each_run_as_it_finishes(tmp_path, monkeypatch):
-    argv = ["--env", "walker_walk", "--arms", "sac_true_reward", "--seeds", "1", "2", "--random-episodes", "1"]
-    argv += [
-        "--output-dir",
-        str(tmp_path / "runs"),
-        "--archive",
-        str(tmp_path / "kept"),
-        "--out",
-        str(tmp_path / "out"),
-    ]
+    argv = kept_argv(tmp_path, ["sac_true_reward"], [1, 2])
     ran = []
 
     def run_one(command, log):  # a run: writes its directory, then fails for seed 2
