@@ -5,15 +5,16 @@ rliable's statistics, the curves and the profiles.
     python benchmarks/learning.py --env walker_walk --arms uniform pref_ppo --seeds 1 2 --workers 2
     python benchmarks/learning.py --report                           # the tables and figures of what has finished
 
-Runs every (arm, seed) cell with the scripts' own CLI in parallel workers of one thread each (never more
-workers than cores), each writing its log to {output-dir}/logs/. Resumable: a rerun skips the cells whose run
-directory holds DONE, and an unfinished cell resumes from its checkpoint. Each finished run's small files and its
-reward model's held-out scores are kept in --archive (committed), so a report, and the skip, need only the archive. An arm is a sweep variant (scripts/sweep.py)
-or one of ARMS (a variant with other flags or a fraction of the budget). A random policy (uniform actions) is
-evaluated on the scripts' evaluation env seeds for the reference line. Then plots/compare.py writes the curves and
-its results table to --out/{env}, and this script adds summary.md there: rliable's IQM of the final return and of
-the AUC with CIs, the probability of improvement over uniform, claims (a) and (b) paired by seed, each run's reward
-model scored on the fixed-pool benchmark's held-out pairs, per-seed tables and the wall time; and profiles.png.
+Runs every (arm, seed) cell with the scripts' own CLI in parallel workers of one thread each (never more workers
+than cores), each writing its log to {output-dir}/logs/. Resumable: a rerun skips the cells whose run directory
+holds DONE, and an unfinished cell resumes from its checkpoint. Each finished run's small files and its reward
+model's held-out scores are kept in --archive (committed), so a report, and the skip, need only the archive. An arm
+is a sweep variant (scripts/sweep.py) or one of ARMS (a variant with other flags or a fraction of the budget). A
+random policy (uniform actions) is evaluated on the scripts' evaluation env seeds for the reference line. Then
+plots/compare.py writes the curves and its results table to --out/{env}, and this script adds summary.md there:
+rliable's IQM of the final return and of the AUC with CIs, the probability of improvement over uniform, claims (a)
+and (b) paired by seed, each run's reward model scored on the fixed-pool benchmark's held-out pairs, per-seed tables
+and the wall time; and profiles.png.
 """
 
 import argparse

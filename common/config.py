@@ -129,7 +129,7 @@ class RunArgs:
     precision: Literal["fp32", "bf16"] = "fp32"
     """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
     capture_video: bool = False
-    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF to TensorBoard)"""
+    """write an mp4 of the first episode of every evaluation to videos/ (and a GIF preview to TensorBoard)"""
     compile: bool = False
     """torch.compile the SAC update, the actor's acting path and the reward ensemble's forward (the same numbers
     as eager within float rounding; docs/speed.md measures what it gains)"""

@@ -13,6 +13,8 @@ from pathlib import Path
 
 from common.files import atomic_write
 
+PREVIEW = 2  # TensorBoard's evaluation GIF: every 2nd frame, at half the width and height
+
 
 class CSVLog:
     """Appends rows with a fixed column order; a missing or NaN value is written as an empty cell.
@@ -95,17 +97,19 @@ class RunLogger:
         self._scalars(table, row, step)
 
     def video(self, tag: str, frames, step: int, fps: int = 30) -> None:
-        """An animated GIF of frames (T, H, W, 3) uint8 in TensorBoard's images (what add_video writes, without
-        moviepy)."""
+        """A preview of frames (T, H, W, 3) uint8 as an animated GIF in TensorBoard's images (what add_video writes,
+        without moviepy): every PREVIEW-th frame at 1/PREVIEW of the size, so a 1000-frame episode is about 5 MB of
+        the event file and seconds of encoding, not 21 MB and 22 s (the mp4 in videos/ keeps every frame)."""
         import io
 
         from PIL import Image
         from tensorboard.compat.proto.summary_pb2 import Summary
 
-        images = [Image.fromarray(f) for f in frames]
+        images = [Image.fromarray(f).reduce(PREVIEW) for f in frames[::PREVIEW]]
         gif = io.BytesIO()
-        images[0].save(gif, format="GIF", save_all=True, append_images=images[1:], duration=1000 // fps, loop=0)
-        t, h, w, c = frames.shape
+        duration = 1000 * PREVIEW // fps
+        images[0].save(gif, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0)
+        (w, h), c = images[0].size, frames.shape[-1]
         image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=gif.getvalue())
         self.tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
 

@@ -81,3 +81,28 @@ def test_a_run_off_a_terminal_shows_its_progress_sessions_and_evaluations(small_
         "2000",
         "3000",
     ]
+
+
+def test_tensorboards_evaluation_video_is_a_preview_of_every_second_frame_at_half_size(tmp_path):
+    import io
+
+    import numpy as np
+    from PIL import Image
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    frames = np.zeros((10, 6, 8, 3), np.uint8)
+    for t in range(10):
+        frames[t, :, t % 8] = 25 * t  # every frame its own: a GIF merges repeated ones
+    log = logger.RunLogger(tmp_path, {})
+    log.video("eval/video", frames, 7, fps=30)
+    log.tb.close()
+    acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
+    acc.Reload()
+    (event,) = acc.Images("eval/video")
+    gif = Image.open(io.BytesIO(event.encoded_image_string))
+    assert event.step == 7 and (event.width, event.height) == gif.size == (4, 3) and gif.n_frames == 5
+    assert abs(gif.info["duration"] - 2000 / 30) <= 10  # 15 frames a second, the episode's pace (GIF: in 10 ms)
+    for k in range(5):  # frames 0, 2, 4, ...: each the 2x2 mean of its pixels
+        gif.seek(k)
+        shown = np.asarray(gif.convert("RGB"), dtype=float)
+        assert np.allclose(shown, frames[2 * k].reshape(3, 2, 4, 2, 3).mean((1, 3)), atol=2)

@@ -367,7 +367,8 @@ def test_show_queries_and_capture_video_render_without_changing_the_run(tmp_path
     assert next(reader)["size"] == (320, 240) and sum(1 for _ in reader) == 1000
     acc = EventAccumulator(str(run / "tb"), size_guidance={"images": 0})
     acc.Reload()
-    assert [e.step for e in acc.Images("eval/video")] == [2500]
+    (gif,) = acc.Images("eval/video")  # TensorBoard's preview: half the size, every second frame
+    assert gif.step == 2500 and (gif.width, gif.height) == (160, 120)
 
     out = tmp_path / "labels.npz"
     assert export_npz(run / "labels.jsonl", out) == 6
