@@ -98,8 +98,8 @@ class RunLogger:
 
     def video(self, tag: str, frames, step: int, fps: int = 30) -> None:
         """A preview of frames (T, H, W, 3) uint8 as an animated GIF in TensorBoard's images (what add_video writes,
-        without moviepy): every PREVIEW-th frame at 1/PREVIEW of the size, so a 1000-frame episode is about 5 MB of
-        the event file and seconds of encoding, not 21 MB and 22 s (the mp4 in videos/ keeps every frame)."""
+        without moviepy): every PREVIEW-th frame at 1/PREVIEW of the size, so that an episode's GIF stays a small
+        part of the event file and of the run's time (docs/outputs.md); the mp4 in videos/ keeps every frame."""
         import io
 
         from PIL import Image
