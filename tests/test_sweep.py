@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, SMALL_FLAGS, read_csv
+from conftest import ROOT, SMALL, SMALL_FLAGS, argv, read_csv
 from test_resume import assert_same_run
 
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -66,7 +66,9 @@ def run_seeds(*args):
 def test_run_seeds_skips_finished_cells_and_runs_the_rest_in_parallel(tmp_path, small_runs):
     done = tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
     shutil.copytree(small_runs[0], done)
-    args = ["--output-dir", str(tmp_path), "--seeds", "7", "8", "9", "--budgets", "30", "--", *SMALL_FLAGS]
+    # the runs to make are short: seed 7 is skipped by its DONE, whatever its flags
+    short = argv({**SMALL, "--num-unsup-steps": "500", "--num-train-steps": "1200", "--num-interact": "200"})
+    args = ["--output-dir", str(tmp_path), "--seeds", "7", "8", "9", "--budgets", "30", "--", *short]
     dry = run_seeds("--dry-run", *args)
     assert dry.returncode == 0 and len(dry.stdout.splitlines()) == 2 and "--seed 7 " not in dry.stdout
     assert not (tmp_path / "walker_walk" / "pebble_uniform" / "feedback30" / "seed8").exists()
