@@ -152,7 +152,7 @@ KING_FLAGS = ["--feedback-mode", "king"]
 @pytest.mark.slow
 def test_a_king_run_logs_its_inferred_labels_and_resumes_bit_for_bit(tmp_path):
     from test_end_to_end import strip_timing
-    from test_resume import RUN, command, interrupt
+    from test_resume import RUN, command, first_session_logged, interrupt
 
     full = tmp_path / "full"
     run_script(*command(full)[1:], *KING_FLAGS)
@@ -161,8 +161,9 @@ def test_a_king_run_logs_its_inferred_labels_and_resumes_bit_for_bit(tmp_path):
     assert all(int(r["queries"]) == int(r["labeled"]) for r in sessions)  # the oracle answers every query
 
     cut = tmp_path / "cut"
-    code, err = interrupt(cut, signal.SIGTERM, 1.0, cmd=[*command(cut), *KING_FLAGS])
-    assert code == 75, err[-2000:]
+    between = first_session_logged(cut.joinpath(*RUN))  # the chain's labels and counts cross the resume
+    code, err = interrupt(cut, signal.SIGTERM, 0.2, cmd=[*command(cut), *KING_FLAGS], until=between)
+    assert code == 75 and len(read_csv(cut.joinpath(*RUN, "sessions.csv"))) < len(sessions), err[-2000:]
     run_script(*command(cut)[1:], *KING_FLAGS)
     for table in ("train.csv", "eval.csv", "sessions.csv"):
         assert strip_timing(read_csv(cut.joinpath(*RUN, table))) == strip_timing(read_csv(full.joinpath(*RUN, table)))

@@ -59,6 +59,13 @@ def interrupt(out, sig, after, once=None, cmd=None, until=None):
     return proc.returncode, err
 
 
+def first_session_logged(run_dir):
+    """For interrupt's `until`: the run has logged its first feedback session (sessions.csv is written from the
+    start, its header first, then a row a session)."""
+    sessions = run_dir / "sessions.csv"
+    return lambda: sessions.exists() and len(sessions.read_text().splitlines()) > 1
+
+
 def assert_same_run(a, b, parts=("actor", "critic", "critic_target", "reward_model")):
     for name in ("train.csv", "eval.csv", "sessions.csv"):
         assert strip_timing(read_csv(a / name)) == strip_timing(read_csv(b / name)), name

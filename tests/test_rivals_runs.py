@@ -12,7 +12,7 @@ import pytest
 
 from conftest import ROOT, SMALL, argv, read_csv
 from test_human import HumanRun
-from test_resume import assert_same_run, interrupt
+from test_resume import assert_same_run, first_session_logged, interrupt
 
 # per script, what keeps its reward training small here (the mechanisms are all on)
 RIVALS = {
@@ -35,9 +35,8 @@ def run_dir(script: str, out):
 def stopped_after_the_first_session(script: str, out) -> tuple:
     """test_resume.interrupt for a rival: a SIGTERM once the first session has written sessions.csv (step 1500),
     so the checkpoint holds the rival's state after a session and the resumed run makes the second one."""
-    sessions = run_dir(script, out) / "sessions.csv"  # written from the start: its header, then a row a session
-    first = lambda: sessions.exists() and len(sessions.read_text().splitlines()) > 1  # noqa: E731
-    return interrupt(out, signal.SIGTERM, 0.2, cmd=command(script, out), until=first)
+    until = first_session_logged(run_dir(script, out))
+    return interrupt(out, signal.SIGTERM, 0.2, cmd=command(script, out), until=until)
 
 
 def ask_call(script: str) -> str:
