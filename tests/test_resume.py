@@ -16,6 +16,12 @@ from test_end_to_end import strip_timing
 RUN = ("walker_walk", "pebble_uniform", "feedback30", "seed7")
 
 
+def small_run(out, *extra, check=True):
+    """The baseline on the small flag set, seed 7 (small_runs' run), into `out`, with `extra` flags."""
+    flags = ["--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out), *extra]
+    return run_script("pebble_uniform.py", *flags, check=check)
+
+
 def command(out):
     return [
         sys.executable,
@@ -118,42 +124,16 @@ def test_a_corrupt_checkpoint_is_named_and_the_previous_one_is_used(tmp_path, sm
 def test_finished_runs_are_left_alone(small_runs, tmp_path):
     out = small_runs[0].parents[3]
     before = (small_runs[0] / "eval.csv").read_text()
-    proc = run_script(
-        "pebble_uniform.py", "--env", "walker_walk", "--seed", "7", *SMALL_FLAGS, "--output-dir", str(out)
-    )
+    proc = small_run(out)
     assert "holds a finished run (DONE); nothing to do" in proc.stderr
-    proc = run_script(
-        "pebble_uniform.py",
-        "--env",
-        "walker_walk",
-        "--seed",
-        "7",
-        *SMALL_FLAGS,
-        "--output-dir",
-        str(out),
-        "--resume",
-        "never",
-        check=False,
-    )
+    proc = small_run(out, "--resume", "never", check=False)
     assert proc.returncode == 2 and "already holds a finished run" in proc.stderr
     assert (small_runs[0] / "eval.csv").read_text() == before
 
 
 def test_a_run_with_other_flags_is_never_resumed_into(small_runs):
     out = small_runs[0].parents[3]
-    proc = run_script(
-        "pebble_uniform.py",
-        "--env",
-        "walker_walk",
-        "--seed",
-        "7",
-        *SMALL_FLAGS,
-        "--output-dir",
-        str(out),
-        "--teacher-beta",
-        "2",
-        check=False,
-    )
+    proc = small_run(out, "--teacher-beta", "2", check=False)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1 and "holds a run with other flags (teacher_beta)" in err[0]
 
@@ -162,15 +142,8 @@ def test_settings_that_do_not_change_results_are_not_part_of_a_runs_identity(sma
     """Threads, checkpoint interval, progress lines, keep-checkpoints, the device and a moved output dir."""
     moved = tmp_path / "moved"
     shutil.copytree(small_runs[0].parents[3], moved)
-    proc = run_script(
-        "pebble_uniform.py",
-        "--env",
-        "walker_walk",
-        "--seed",
-        "7",
-        *SMALL_FLAGS,
-        "--output-dir",
-        str(moved),
+    proc = small_run(
+        moved,
         "--num-threads",
         "1",
         "--checkpoint-every",
@@ -188,17 +161,7 @@ def test_an_unreadable_checkpoint_without_a_previous_one_says_what_to_do(small_r
     shutil.copytree(small_runs[0], run)
     (run / "DONE").unlink()
     (run / "checkpoint.pt").write_bytes(b"")  # empty: a disk that filled up
-    proc = run_script(
-        "pebble_uniform.py",
-        "--env",
-        "walker_walk",
-        "--seed",
-        "7",
-        *SMALL_FLAGS,
-        "--output-dir",
-        str(tmp_path),
-        check=False,
-    )
+    proc = small_run(tmp_path, check=False)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1, err
     assert "no readable checkpoint" in err[0] and "checkpoint.pt is unreadable" in err[0] and "--overwrite" in err[0]
