@@ -177,6 +177,17 @@ def finished(run: Planned) -> Planned:
     return None
 
 
+def expected_minutes(done: list):
+    """A run's expected wall time in minutes, from the finished ones: the median of its arm's on its task, else of
+    its task's, else 0 (nothing known yet: it starts)."""
+    walls = {}
+    for r in done:
+        minutes = json.loads((r.run_dir / DONE).read_text())["wall_time"] / 60
+        walls.setdefault((r.cell.env, r.name), []).append(minutes)
+        walls.setdefault(r.cell.env, []).append(minutes)
+    return lambda r: float(np.median(walls.get((r.cell.env, r.name), walls.get(r.cell.env, [0.0]))))
+
+
 def archive(run: Planned, scores: dict) -> None:
     """Copies a finished run's small files and its held-out scores to its archived copy, once."""
     if run.kept is None or run.kept == run.run_dir or (run.kept / DONE).exists():
@@ -465,6 +476,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="where each finished run's small files and held-out scores are kept (committed: a report reads a "
         "run from there when its run directory is gone, and a kept run is not run again); '' for none",
     )
+    p.add_argument(
+        "--hours",
+        type=float,
+        default=None,
+        help="this sitting's length: start no run that would end after it (expected: the median wall time of the "
+        "arm's finished runs on the task, else of the task's), so no run is cut short and lost with the machine",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     p.add_argument(
         "--report",
@@ -476,6 +494,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     opts.archive = opts.archive if str(opts.archive) not in ("", ".") else None
     if opts.workers < 1:
         p.error("--workers must be >= 1")
+    if opts.hours is not None and opts.hours <= 0:
+        p.error("--hours must be > 0")
     unknown = sorted({arm(a).variant for a in opts.arms or []} - sweep.KNOWN)
     if unknown:
         p.error(f"unknown arms {unknown} (known: {sorted(sweep.KNOWN | set(ARMS))})")
@@ -495,8 +515,12 @@ def main(argv=None) -> int:
     start = time.time()
     if not opts.report:
         lock = threading.Lock()  # one pool made, one archive written at a time
+        deadline = None if opts.hours is None else start + 3600 * opts.hours
 
-        def run_and_keep(r: Planned) -> int:
+        def run_and_keep(r: Planned):
+            took = expected_minutes([f for f in map(finished, runs) if f is not None])
+            if deadline is not None and time.time() + 60 * took(r) > deadline:
+                return None  # it would not finish in this sitting: left for the next, not started and lost
             code = run_one(r.command, r.log)
             if code == 0:
                 with lock:
@@ -505,12 +529,14 @@ def main(argv=None) -> int:
 
         with ThreadPoolExecutor(opts.workers) as pool:
             codes = list(pool.map(run_and_keep, todo))
-        failed = [(r.log, c) for r, c in zip(todo, codes) if c != 0]
+        failed = [(r.log, c) for r, c in zip(todo, codes) if c not in (0, None)]
         for log, code in failed:
             print(f"failed (exit {code}): see {log}", file=sys.stderr)
         if failed:
             return 1
-        todo = []
+        if None in codes:
+            print(f"{codes.count(None)} runs not started: they would end after --hours {opts.hours}")
+        todo = [r for r, c in zip(todo, codes) if c is None]
     wall = None if opts.report else time.time() - start
     done = [finished(r) for r in runs if r not in todo]
     if not done:

@@ -239,3 +239,27 @@ def test_the_default_archive_is_a_folder_git_keeps():
     if check.returncode == 128:
         pytest.skip("not a git checkout")
     assert check.returncode == 1, f"{where} is git-ignored: a run kept there would be lost with the machine"
+
+
+def test_hours_starts_only_the_runs_that_end_within_the_sitting(tmp_path, monkeypatch, capsys):
+    argv = kept_argv(tmp_path, ["uniform"], [1, 2, 3, 4]) + ["--workers", "1", "--hours", "1"]
+    first, *_ = learning.planned(parse(*argv))
+    fake_run(first.kept, [0, 100, 200, 300, 400, 500], 0.3, wall=1500.0)  # kept from an earlier sitting: 25 min
+    clock, ran = [1e6], []
+
+    def run_one(command, log):  # a run of 25 minutes on the clock
+        run = next(r for r in learning.planned(parse(*argv)) if r.command == command)
+        ran.append(run.cell.seed)
+        clock[0] += 1500.0
+        fake_run(run.run_dir, [0, 100, 200, 300, 400, 500], 0.3, wall=1500.0)
+        return 0
+
+    monkeypatch.setattr(learning, "run_one", run_one)
+    monkeypatch.setattr(learning.time, "time", lambda: clock[0])
+    assert learning.main(argv) == 0
+    assert ran == [2, 3]  # 25 + 25 minutes fit the hour; a third would end at 75
+    out = capsys.readouterr().out
+    assert "1 runs not started: they would end after --hours 1.0" in out
+    assert "Not finished, left out: uniform seed 4." in (tmp_path / "out" / "walker_walk" / "summary.md").read_text()
+    with pytest.raises(SystemExit):
+        learning.main([*argv, "--hours", "0"])
