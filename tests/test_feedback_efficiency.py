@@ -32,15 +32,17 @@ def opts(*argv):
     return fe.parse_args(["--segment", "10", "--reward-update", "20", "--reward-batch", "10", *argv])
 
 
-# the rivals' reward training made small here: fewer steps per label, fewer unlabelled pairs for SURF
+# the rivals' reward training made small here: fewer steps per label, fewer unlabelled pairs for SURF, and fewer
+# reward steps per label for SURF, whose steps never stop early (at 50 it took ten times another arm's seconds)
 RIVAL_FLAGS = {"qpa": {}, "surf": dict(inv_label_ratio=2, mu=1)}
+ITERS = {"surf": "20"}  # --reward-update-iters; every other arm 50
 
 
 @pytest.mark.parametrize("arm", [a for a in fe.ARMS if a not in fe.KING])  # king's: its own test below
 def test_every_arm_learns_a_linear_reward_above_90_percent(linear_pool, arm, monkeypatch):
     if arm in RIVAL_FLAGS:
         monkeypatch.setitem(fe.ARMS, arm, (arm, RIVAL_FLAGS[arm]))
-    rows = fe.protocol(arm, linear_pool, budget=100, seed=0, opts=opts("--reward-update-iters", "50"))
+    rows = fe.protocol(arm, linear_pool, budget=100, seed=0, opts=opts("--reward-update-iters", ITERS.get(arm, "50")))
     acc = [r["accuracy"] for r in rows]
     assert len(rows) == 10 and rows[-1]["labels_used"] == 100
     if arm == "qpa":  # its queries come from the last 10 of the 20 episodes, the test pairs from all 20
