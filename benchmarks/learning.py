@@ -179,13 +179,13 @@ def finished(run: Planned) -> Planned:
 
 def expected_minutes(done: list):
     """A run's expected wall time in minutes, from the finished ones: the median of its arm's on its task, else of
-    its task's, else 0 (nothing known yet: it starts)."""
+    its task's, else of every finished run's, else 0 (nothing known yet: it starts)."""
     walls = {}
     for r in done:
         minutes = json.loads((r.run_dir / DONE).read_text())["wall_time"] / 60
-        walls.setdefault((r.cell.env, r.name), []).append(minutes)
-        walls.setdefault(r.cell.env, []).append(minutes)
-    return lambda r: float(np.median(walls.get((r.cell.env, r.name), walls.get(r.cell.env, [0.0]))))
+        for key in ((r.cell.env, r.name), r.cell.env, None):
+            walls.setdefault(key, []).append(minutes)
+    return lambda r: float(np.median(walls.get((r.cell.env, r.name)) or walls.get(r.cell.env) or walls.get(None, [0])))
 
 
 def archive(run: Planned, scores: dict) -> None:
@@ -481,7 +481,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=float,
         default=None,
         help="this sitting's length: start no run that would end after it (expected: the median wall time of the "
-        "arm's finished runs on the task, else of the task's), so no run is cut short and lost with the machine",
+        "arm's finished runs on the task, else of the task's, else of all), so that no run is cut short and lost",
     )
     p.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     p.add_argument(

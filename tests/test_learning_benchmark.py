@@ -263,3 +263,7 @@ def test_hours_starts_only_the_runs_that_end_within_the_sitting(tmp_path, monkey
     assert "Not finished, left out: uniform seed 4." in (tmp_path / "out" / "walker_walk" / "summary.md").read_text()
     with pytest.raises(SystemExit):
         learning.main([*argv, "--hours", "0"])
+    # another task with nothing finished is expected to take what the finished runs took (25 min), not 0
+    cheetah = learning.planned(parse("--env", "cheetah_run", "--arms", "uniform", "--seeds", "1"))[0]
+    assert learning.expected_minutes([learning.finished(first)])(cheetah) == 25.0
+    assert learning.expected_minutes([])(cheetah) == 0.0
