@@ -1,8 +1,14 @@
 """dm_control suite tasks behind a minimal step/reset interface (BPref's dmc2gym, without gym)."""
 
+import os
+
 import numpy as np
 
 EVAL_SEED_OFFSET = 1_000_000  # the evaluation env's seed is the run's seed + this: its own episodes, never training's
+# Frames are rendered without multisampling and with a 1024-texel shadow map (walker_walk's own settings: 4
+# samples, 2048). On a CPU's software renderer that halves the time of a frame, and at 320x240 the frames look the
+# same (docs/outputs.md). CLEANPEBBLE_RENDER_FULL=1 keeps the task's settings. Rendering never changes a run's numbers.
+FAST_RENDER = {"offsamples": 0, "shadowsize": 1024}
 
 
 def suite_tasks() -> dict:
@@ -36,6 +42,7 @@ class DMCEnv:
             raise ValueError(f"env {name!r} has no time limit; PEBBLE needs fixed-length episodes")
         self.episode_length = int(round(steps))
         self.state_dim = int(self._env.physics.get_state().size)
+        self._render_set = False
         self.previous_state = None  # MuJoCo's state (qpos, qvel, act) before the last step: what a frame of it needs
 
     @staticmethod
@@ -52,14 +59,24 @@ class DMCEnv:
         ts = self._env.step(a.astype(np.float32))
         return self._flat(ts.observation), float(ts.reward or 0.0), ts.last()
 
+    def _physics_to_render(self):
+        """The physics, with FAST_RENDER set before its first frame makes the rendering context."""
+        physics = self._env.physics
+        if not self._render_set:
+            self._render_set = True
+            if os.environ.get("CLEANPEBBLE_RENDER_FULL", "0") != "1":
+                for name, value in FAST_RENDER.items():
+                    setattr(physics.model.vis.quality, name, value)
+        return physics
+
     def render(self, height: int = 240, width: int = 320) -> np.ndarray:
         """The current frame, (height, width, 3) uint8, from the task's first camera (needs MUJOCO_GL=egl)."""
-        return self._env.physics.render(height, width, camera_id=0)
+        return self._physics_to_render().render(height, width, camera_id=0)
 
     def render_states(self, states: np.ndarray, height: int = 240, width: int = 320) -> np.ndarray:
         """Frames (n, height, width, 3) of the physics states (n, state_dim) saved by `previous_state`. Use an env
         of its own for this: the states replace this env's."""
-        physics, frames = self._env.physics, []
+        physics, frames = self._physics_to_render(), []
         for state in states:
             with physics.reset_context():
                 physics.set_state(state)

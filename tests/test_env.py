@@ -37,3 +37,35 @@ def test_seeded_task_randomness_and_episode_end():
     assert np.array_equal(oa, ob) and not np.array_equal(oa, oc)
     dones = [a.step(np.zeros(6, np.float32))[2] for _ in range(1000)]
     assert dones[-1] and not any(dones[:-1])
+
+
+RENDER = """
+import os, sys
+os.environ["MUJOCO_GL"] = "egl"
+import numpy as np
+from common.env import DMCEnv
+env = DMCEnv("walker_walk", 0)
+env.reset()
+quality = env._env.physics.model.vis.quality
+task = [quality.offsamples, quality.shadowsize]  # the task's own settings, before the first frame
+frame = env.render()
+np.save(sys.argv[1], np.concatenate([frame.ravel(), task, [quality.offsamples, quality.shadowsize]]).astype(np.int64))
+"""
+
+
+def test_frames_render_fast_unless_asked_for_mujocos_settings_and_look_the_same(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    out = {}
+    for name, full in (("fast", "0"), ("full", "1")):
+        env = {**os.environ, "CLEANPEBBLE_RENDER_FULL": full}
+        subprocess.run([sys.executable, "-c", RENDER, str(tmp_path / name)], cwd=ROOT, env=env, check=True)
+        out[name] = np.load(tmp_path / f"{name}.npy")
+    assert list(out["fast"][-2:]) == [0, 1024] and list(out["fast"][-4:-2]) == [4, 2048]  # walker's: 4 samples
+    assert list(out["full"][-2:]) == list(out["full"][-4:-2])  # the task's settings kept
+    fast, full = (v[:-4].reshape(240, 320, 3) for v in out.values())
+    assert not np.array_equal(fast, full) and np.abs(fast - full).mean() < 1.0  # of 255: another image, alike
