@@ -406,15 +406,18 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         f"Random policy (uniform actions, {len(random_returns)} episodes on the evaluation envs): "
         f"{np.mean(random_returns):.1f} +- {np.std(random_returns):.1f}.",
         "",
-        "| run | seed | wall time (min) | steps/s |",
-        "|---|---|---|---|",
+        "| run | seed | wall time (min) | steps/s | CPU |",
+        "|---|---|---|---|---|",
     ]
     total = 0.0
     for r in runs:
         done = json.loads((r.run_dir / DONE).read_text())
+        config = r.run_dir / "config.json"
+        cpu = json.loads(config.read_text()).get("cpu", "not recorded") if config.exists() else "not recorded"
         total += done["wall_time"]
         lines.append(
-            f"| {r.name} | {r.cell.seed} | {done['wall_time'] / 60:.1f} | {done['step'] / done['wall_time']:.0f} |"
+            f"| {r.name} | {r.cell.seed} | {done['wall_time'] / 60:.1f} | {done['step'] / done['wall_time']:.0f} "
+            f"| {cpu} |"
         )
     if missing:
         lines += ["", f"Not finished, left out: {', '.join(missing)}."]

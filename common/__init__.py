@@ -14,15 +14,35 @@ CLEANPEBBLE_MALLOC=default leaves glibc's own settings.
 
 import ctypes
 import os
+import platform
+
+
+def _cpuinfo(key: str) -> str:
+    """The first value of `key` in /proc/cpuinfo (CLEANPEBBLE_CPUINFO: another file, e.g. a test's fake CPU); ''
+    where there is none."""
+    try:
+        with open(os.environ.get("CLEANPEBBLE_CPUINFO", "/proc/cpuinfo")) as f:
+            for line in f:
+                name, _, value = line.partition(":")
+                if name.strip() == key:
+                    return value.strip()
+    except OSError:
+        pass
+    return ""
 
 
 def _cpu_has(flag: str) -> bool:
-    """Whether /proc/cpuinfo (CLEANPEBBLE_CPUINFO: another file, e.g. a test's fake CPU) lists the flag."""
-    try:
-        with open(os.environ.get("CLEANPEBBLE_CPUINFO", "/proc/cpuinfo")) as f:
-            return any(line.startswith("flags") and flag in line.split() for line in f)
-    except OSError:
-        return False
+    """Whether the CPU's flags in /proc/cpuinfo list the flag."""
+    return flag in _cpuinfo("flags").split()
+
+
+def cpu_kind() -> str:
+    """The CPU's model and its widest vector units, e.g. 'AMD EPYC (AVX2)': what a run's fp32 arithmetic depends on
+    (kernels of different CPU kinds round differently, so only runs of one kind are bit for bit comparable)."""
+    units = [name for flag, name in (("avx512f", "AVX-512"), ("amx_bf16", "AMX")) if _cpu_has(flag)]
+    units = units or [name for flag, name in (("avx2", "AVX2"), ("sse4_2", "SSE4.2")) if _cpu_has(flag)][:1]
+    model = _cpuinfo("model name") or platform.processor() or platform.machine()
+    return f"{model} ({', '.join(units)})" if units else model
 
 
 def native_bf16() -> bool:

@@ -191,7 +191,7 @@ class Run:
             )
         config = dict(dataclasses.asdict(args), variant=self.variant, run_dir=str(self.dir), device=str(device))
         config.update(episode_length=self.env.episode_length, python=platform.python_version())
-        config.update(torch=torch.__version__, threads=torch.get_num_threads())
+        config.update(torch=torch.__version__, threads=torch.get_num_threads(), cpu=common.cpu_kind())
         if self.feedback:
             config.update(sessions=len(schedule), session_steps=[s for s, _ in schedule])
             config.update(session_queries=[n for _, n in schedule])
@@ -211,6 +211,13 @@ class Run:
                 self.saved = checkpoint.load(self.dir)
             except ValueError as err:
                 self.fail(str(err))
+            started = json.loads((self.dir / "config.json").read_text()).get("cpu", config["cpu"])
+            if started != config["cpu"]:
+                print(
+                    f"warning: {self.dir} started on {started} and resumes on {config['cpu']}: another CPU kind's fp32 "
+                    "kernels round differently, so the rest of the run will not be bit for bit an uninterrupted run's",
+                    file=sys.stderr,
+                )
             return
         if self.plan == "restart":
             print(f"{self.dir}: the run stopped before its first checkpoint; starting it over", file=sys.stderr)

@@ -8,6 +8,7 @@ import scipy.stats
 
 import pytest
 
+import common
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -60,6 +61,12 @@ def fake_run(run_dir, returns, pearson=None, wall=600.0):
             f"step,reward_pearson,reward_spearman\n10000,0.1,0.1\n58000,{pearson},{pearson / 2}\n"
         )
     (run_dir / "DONE").write_text(json.dumps(dict(step=60000, wall_time=wall)))
+    (run_dir / "config.json").write_text(json.dumps(dict(cpu="Fake CPU (AVX2)")))
+
+
+def planned_run(argv, command):
+    """The planned run that `command` runs."""
+    return next(r for r in learning.planned(parse(*argv)) if r.command == command)
 
 
 FINALS = {  # arm: final return of seeds 1-4
@@ -198,6 +205,7 @@ def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_pa
     kept = json.loads((uniform.kept / learning.HELDOUT).read_text())
     assert kept == {k: float(v) for k, v in expected.items()}
     assert f"{kept['accuracy']:.3f} [" in text and json.loads((sac.kept / learning.HELDOUT).read_text()) == {}
+    assert f"| {common.cpu_kind()} |" in text and "| Fake CPU (AVX2) |" in text  # each run's CPU kind
     assert sorted(p.name for p in uniform.kept.iterdir()) == sorted([*learning.KEPT, learning.HELDOUT])
 
     shutil.rmtree(tmp_path / "runs")  # a fresh clone: only the archive is left, and it is enough
@@ -217,7 +225,7 @@ def test_the_grid_archives_each_run_as_it_finishes(tmp_path, monkeypatch):
     ran = []
 
     def run_one(command, log):  # a run: writes its directory, then fails for seed 2
-        run = next(r for r in learning.planned(parse(*argv)) if r.command == command)
+        run = planned_run(argv, command)
         ran.append(run.cell.seed)
         fake_run(run.run_dir, [0, 100, 200, 300, 400, 500])
         return 0 if run.cell.seed == 1 else 1
@@ -227,7 +235,7 @@ def test_the_grid_archives_each_run_as_it_finishes(tmp_path, monkeypatch):
     first, second = learning.planned(parse(*argv))
     assert ran == [1, 2] and (first.kept / "DONE").exists() and not second.kept.exists()
     kept = sorted(p.name for p in first.kept.iterdir())  # SAC on the true reward: no sessions, no reward model
-    assert kept == sorted(["DONE", "eval.csv", learning.HELDOUT])
+    assert kept == sorted(["DONE", "config.json", "eval.csv", learning.HELDOUT])
     assert (first.kept / "eval.csv").read_bytes() == (first.run_dir / "eval.csv").read_bytes()
 
 
@@ -248,7 +256,7 @@ def test_hours_starts_only_the_runs_that_end_within_the_sitting(tmp_path, monkey
     clock, ran = [1e6], []
 
     def run_one(command, log):  # a run of 25 minutes on the clock
-        run = next(r for r in learning.planned(parse(*argv)) if r.command == command)
+        run = planned_run(argv, command)
         ran.append(run.cell.seed)
         clock[0] += 1500.0
         fake_run(run.run_dir, [0, 100, 200, 300, 400, 500], 0.3, wall=1500.0)

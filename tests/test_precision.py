@@ -19,6 +19,7 @@ FLAGS = {
     "avx512_no_bf16": "fpu sse2 avx2 avx512f avx512bw",
 }
 NATIVE = {"xeon_amx": True, "avx512_bf16_only": True, "epyc_avx2": False, "avx512_no_bf16": False}
+KIND = {"xeon_amx": "AVX-512, AMX", "avx512_bf16_only": "AVX-512", "epyc_avx2": "AVX2", "avx512_no_bf16": "AVX-512"}
 
 
 @pytest.fixture(params=sorted(FLAGS))
@@ -31,6 +32,14 @@ def fake_cpu(request, tmp_path, monkeypatch):
 
 def test_native_bf16_reads_the_cpu_flags(fake_cpu):
     assert common.native_bf16() == NATIVE[fake_cpu]
+
+
+def test_the_cpu_kind_names_the_model_and_its_widest_vector_units(fake_cpu, tmp_path, monkeypatch):
+    assert common.cpu_kind() == f"fake ({KIND[fake_cpu]})"  # what config.json records as `cpu`
+    bare = tmp_path / "bare"
+    bare.write_text("processor\t: 0\nmodel name\t: Some CPU @ 2.0GHz\nflags\t\t: fpu sse2\n")
+    monkeypatch.setenv("CLEANPEBBLE_CPUINFO", str(bare))
+    assert common.cpu_kind() == "Some CPU @ 2.0GHz"
 
 
 def test_a_bf16_run_warns_only_on_a_cpu_without_native_bf16(fake_cpu):

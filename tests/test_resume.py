@@ -9,7 +9,9 @@ import time
 
 import torch
 
+import common
 from common.checkpoint import EXIT_PREEMPTED
+from common.rundir import write_json
 from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS, read_csv, run_script
 from test_end_to_end import strip_timing
 
@@ -115,9 +117,14 @@ def test_a_corrupt_checkpoint_is_named_and_the_previous_one_is_used(tmp_path, sm
     assert status == EXIT_PREEMPTED and (run / "checkpoint.prev.pt").exists()
     data = (run / "checkpoint.pt").read_bytes()
     (run / "checkpoint.pt").write_bytes(data[: len(data) // 3])  # truncated
+    config = json.loads((run / "config.json").read_text())
+    assert config["cpu"] == common.cpu_kind() == json.loads((small_runs[0] / "config.json").read_text())["cpu"]
+    write_json(run / "config.json", {**config, "cpu": "Other CPU (AVX-512)"})  # as if it had started on another kind
     proc = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert f"checkpoint {run / 'checkpoint.pt'} is unreadable" in proc.stderr
+    assert f"started on Other CPU (AVX-512) and resumes on {common.cpu_kind()}" in proc.stderr  # said, not refused
+    assert json.loads((run / "config.json").read_text())["cpu"] == "Other CPU (AVX-512)"  # the start's, kept
     assert_same_run(run, small_runs[0])
 
 
