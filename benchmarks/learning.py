@@ -334,6 +334,8 @@ def paired(a: Scores, b: Scores, field: str, digits: int) -> str:
 CLAIMS = {
     "(a) minmax k-means beats uniform at the same labels": ("minmax_kmeans", "uniform"),
     "(b) minmax k-means with half the labels matches uniform": ("minmax_kmeans_half", "uniform"),
+    # not a claim but the dissertation's proposal (sections 3.8 and 6), outside the grid: --arms uniform uniform_king
+    "(c) king-of-the-hill feedback beats uniform pairs at the same answers": ("uniform_king", "uniform"),
 }
 
 
@@ -369,7 +371,8 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         )
     lines += [
         "",
-        "The dissertation's claims, paired by seed (arm minus uniform, mean [95% CI], seeds where higher):",
+        "The dissertation's claims (and its proposal, king-of-the-hill, where it ran), paired by seed "
+        "(arm minus uniform, mean [95% CI], seeds where higher):",
         "",
     ]
     lines += ["| claim | final return | AUC | held-out accuracy |", "|---|---|---|---|"]

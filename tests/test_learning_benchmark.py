@@ -74,6 +74,7 @@ FINALS = {  # arm: final return of seeds 1-4
     "uniform": [200, 300, 250, 100],
     "minmax_kmeans": [260, 290, 300, 400],
     "minmax_kmeans_half": [100, 310, 200, 90],
+    "uniform_king": [150, 320, 200, 90],
 }
 
 
@@ -107,8 +108,10 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     assert f"| {d.mean():+.0f} [" in claim_a and "3/4 seeds higher" in claim_a
     claim_b = next(line for line in text.splitlines() if line.startswith("| (b)"))
     assert "1/4 seeds higher" in claim_b and f"{np.mean(d) / 10000:+.3f} [" in claim_a
+    claim_c = next(line for line in text.splitlines() if line.startswith("| (c)"))  # the proposal: -50, +20, -50, -10
+    assert "| -22 [" in claim_c and "1/4 seeds higher" in claim_c
     assert "Spearman 1.00" in text  # held-out accuracy here rises with the final return, run by run
-    assert "| uniform | 2 | 30.0 | 33 |" in text and "8.0 core-hours" in text and "16 finished runs" in text
+    assert "| uniform | 2 | 30.0 | 33 |" in text and "10.0 core-hours" in text and "20 finished runs" in text
 
 
 def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, capsys):
