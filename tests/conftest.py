@@ -47,10 +47,32 @@ SLOW_MODULES = {
 }
 
 
+# The modules that take longest, longest first (docs/testing.md has their times). Under -n (with
+# --no-loadscope-reorder in pytest.ini) xdist hands modules to the workers in collection order, so these start first
+# and the short modules fill the end, rather than one long module running alone on one core while the other idles.
+# The first two make no small_runs, so neither worker starts by waiting on the other's lock.
+LONGEST_FIRST = [
+    "test_rivals_runs",
+    "test_human",
+    "test_feedback_efficiency",
+    "test_king",
+    "test_learning",
+    "test_sweep",
+    "test_resume",
+    "test_pref_ppo",
+    "test_selectors",
+    "test_track",
+]
+STALE = (SLOW_MODULES | set(LONGEST_FIRST)) - {p.stem for p in Path(__file__).parent.glob("test_*.py")}
+assert not STALE, f"tests/conftest.py names test modules that do not exist: {sorted(STALE)}"
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
         if item.module.__name__ in SLOW_MODULES or "small_runs" in item.fixturenames:
             item.add_marker(pytest.mark.slow)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))  # stable: the rest keep their order
 
 
 def argv(flags: dict) -> list:
