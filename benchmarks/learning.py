@@ -416,7 +416,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
     for r in runs:
         done = json.loads((r.run_dir / DONE).read_text())
         config = r.run_dir / "config.json"
-        cpu = json.loads(config.read_text()).get("cpu", "not recorded") if config.exists() else "not recorded"
+        cpu = (json.loads(config.read_text()) if config.exists() else {}).get("cpu", "not recorded")
         total += done["wall_time"]
         lines.append(
             f"| {r.name} | {r.cell.seed} | {done['wall_time'] / 60:.1f} | {done['step'] / done['wall_time']:.0f} "

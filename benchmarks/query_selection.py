@@ -26,16 +26,7 @@ import torch  # noqa: E402
 
 from common import speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
-
-SELECTORS = [
-    "uniform",
-    "disagreement",
-    "entropy",
-    "kcenter",
-    "extreme_disagreement",
-    "fixed_centroids",
-    "minmax_kmeans",
-]
+from feedback_efficiency import SELECTORS  # noqa: E402  (the variant scripts' selectors, listed once)
 
 
 def rollout_pool(module, env_name: str, episodes: int, seed: int = 0):

@@ -1,7 +1,12 @@
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from common.env import DMCEnv
+from conftest import ROOT
 
 
 @pytest.mark.parametrize("name,obs_dim,act_dim", [("walker_walk", 24, 6), ("quadruped_walk", 78, 12)])
@@ -53,13 +58,7 @@ np.save(sys.argv[1], np.concatenate([frame.ravel(), task, [quality.offsamples, q
 """
 
 
-def test_frames_render_fast_unless_asked_for_mujocos_settings_and_look_the_same(tmp_path):
-    import os
-    import subprocess
-    import sys
-
-    from conftest import ROOT
-
+def test_frames_render_fast_unless_asked_for_the_tasks_own_settings_and_look_the_same(tmp_path):
     out = {}
     for name, full in (("fast", "0"), ("full", "1")):
         env = {**os.environ, "CLEANPEBBLE_RENDER_FULL": full}

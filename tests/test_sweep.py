@@ -138,6 +138,13 @@ def slurm(tmp_path):
                 os.kill(int((d / pid_file).read_text()), signal.SIGTERM)
 
 
+def sweep_slurm(out, *options):
+    """`scripts/sweep.py slurm` for seeds 7 and 8 at budget 30 of the small flag set, checkpointing every 400 steps."""
+    sweep = [sys.executable, "scripts/sweep.py", "slurm", "--seeds", "7", "8", "--budgets", "30", *options]
+    sweep += ["--output-dir", str(out), "--", *SMALL_FLAGS, "--checkpoint-every", "400"]
+    return subprocess.run(sweep, cwd=ROOT, capture_output=True, text=True, check=True)
+
+
 def squeue(env, job, fmt="%i %T"):
     out = subprocess.run(["squeue", "-h", "-r", "-j", job, "-o", fmt], env=env, capture_output=True, text=True).stdout
     return dict(line.split() for line in out.splitlines())
@@ -146,34 +153,8 @@ def squeue(env, job, fmt="%i %T"):
 def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopped(slurm, tmp_path, small_runs):
     out = tmp_path / "runs"
     script = tmp_path / "sweep.sbatch"
-    gen = subprocess.run(
-        [
-            sys.executable,
-            "scripts/sweep.py",
-            "slurm",
-            "--seeds",
-            "7",
-            "8",
-            "--budgets",
-            "30",
-            "--output-dir",
-            str(out),
-            "--cpus",
-            "1",  # one thread a task, as small_runs
-            "--mem",
-            "1G",
-            "--time",
-            "10:00",
-            "--",
-            *SMALL_FLAGS,
-            "--checkpoint-every",
-            "400",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    # --cpus 1: one thread a task, as small_runs
+    gen = sweep_slurm(out, "--cpus", "1", "--mem", "1G", "--time", "10:00")
     script.write_text(gen.stdout)
     assert (out / "logs").is_dir()  # made by sweep.py: Slurm needs the --output folder before the task starts
     job = subprocess.run(
@@ -205,32 +186,7 @@ def test_a_packed_task_runs_its_cells_side_by_side_and_requeues_them_together(tm
     """--jobs-per-gpu 2: the array task's shell (run here without Slurm, scontrol faked) starts both runs, passes
     USR1 on to both, requeues itself once both have checkpointed, and the rerun task resumes and finishes both."""
     out = tmp_path / "runs"
-    gen = subprocess.run(
-        [
-            sys.executable,
-            "scripts/sweep.py",
-            "slurm",
-            "--seeds",
-            "7",
-            "8",
-            "--budgets",
-            "30",
-            "--output-dir",
-            str(out),
-            "--cpus",
-            "1",
-            "--jobs-per-gpu",
-            "2",
-            "--",
-            *SMALL_FLAGS,
-            "--checkpoint-every",
-            "400",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    gen = sweep_slurm(out, "--cpus", "1", "--jobs-per-gpu", "2")
     assert "#SBATCH --array=0-0" in gen.stdout and "#SBATCH --cpus-per-task=2" in gen.stdout
     assert "#SBATCH --signal=B:USR1@300" in gen.stdout
     script = tmp_path / "task.sh"
