@@ -2,6 +2,8 @@
 
 import importlib
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -241,11 +243,20 @@ def test_readme_documents_the_small_flag_set_the_tests_use():
 
 @pytest.mark.slow
 def test_a_budget_the_steps_cannot_spend_is_announced(tmp_path):
-    proc = run_script("pebble_uniform.py", *SMALL_FLAGS, "--num-train-steps", "2100", "--output-dir", str(tmp_path))
+    """The warning comes with the configuration, before the first step, so the run is killed once it is printed."""
+    argv = [*SMALL_FLAGS, "--num-train-steps", "2100", "--output-dir", str(tmp_path)]
+    cmd = [sys.executable, str(ROOT / "pebble_uniform.py"), *argv]
+    with subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) as proc:
+        printed = []  # stderr up to the warning, or to the run's end if it never comes
+        for line in proc.stderr:
+            printed.append(line)
+            if line.startswith("warning: only"):
+                break
+        proc.kill()
     assert (
         "warning: only 2 feedback sessions fit before --num-train-steps 2100: 20 of the 30 queries of "
-        "--max-feedback will be asked"
-    ) in proc.stderr
+        "--max-feedback will be asked\n"
+    ) in printed, "".join(printed)[-3000:]
 
 
 @pytest.mark.slow
