@@ -169,14 +169,14 @@ def test_quick_mode_end_to_end(tmp_path):
     # three arms, not the 11 of the default grid (test_default_grid_runs_every_arm_... pins that one): a claims arm
     # with uniform, and one that is not in the claims (no cells at 40)
     grid_arms = ["uniform", "disagreement", "minmax_kmeans_literal"]
-    command = [*quick, "--arms", *grid_arms, "--out", str(out)]
+    command = [*quick, "--arms", *grid_arms, "--budgets", "40", "60", "--out", str(out)]  # quick's 100 is 5 sessions
     proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     claims_arms = [arm for arm in grid_arms if fe.in_claims(arm)]  # also at 40 labels: the first 2 of 5 sessions
     assert claims_arms == ["uniform", "minmax_kmeans_literal"]
     csvs = sorted((out / "walker_walk").glob("*.csv"))
     assert len(csvs) == (len(grid_arms) + len(claims_arms)) * 2
-    assert all(len(p.read_text().splitlines()) == (3 if "feedback40_" in p.name else 6) for p in csvs)  # sessions of 20
+    assert all(len(p.read_text().splitlines()) == (3 if "feedback40_" in p.name else 4) for p in csvs)  # sessions of 20
     assert f"{len(claims_arms) * 2} the first sessions of a larger budget's cell" in proc.stderr
     assert " 40 seed " not in proc.stderr  # those cells were not run again
     alone = tmp_path / "alone"  # the derived cells are what running them on their own gives
@@ -190,7 +190,7 @@ def test_quick_mode_end_to_end(tmp_path):
     table = (out / "results.md").read_text()
     assert (out / "accuracy.png").stat().st_size > 10000 and "labels to reach target" in table
     rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    rows = [r for r in rows if r[1] in ("40", "100")]  # the per-arm tables, not the claims
+    rows = [r for r in rows if r[1] in ("40", "60")]  # the per-arm tables, not the claims
     assert [r[0] for r in rows] == ["| " + s for s in claims_arms + grid_arms]
     for r in rows:  # paired deltas vs uniform at the same budget
         assert r[5] == "-" if r[0] == "| uniform" else r[5].startswith(("+", "-0")), r
@@ -203,11 +203,11 @@ def test_quick_mode_end_to_end(tmp_path):
     again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0 and f"{len(csvs)} already in" in again.stderr and " 0 to run" in again.stderr
     assert (out / "results.md").read_text() == table
-    (out / "walker_walk" / "uniform_feedback100_seed1.csv").unlink()  # --report: the finished cells only, runs nothing
+    (out / "walker_walk" / "uniform_feedback60_seed1.csv").unlink()  # --report: the finished cells only, runs nothing
     report = subprocess.run([*command, "--report"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert report.returncode == 0 and " 1 to run" in report.stderr
-    assert not (out / "walker_walk" / "uniform_feedback100_seed1.csv").exists()
-    assert "| uniform | 100 | 1 |" in (out / "results.md").read_text()
+    assert not (out / "walker_walk" / "uniform_feedback60_seed1.csv").exists()
+    assert "| uniform | 60 | 1 |" in (out / "results.md").read_text()
     other = subprocess.run([*command, "--reward-batch", "10"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert other.returncode != 0 and "holds cells run with other options" in other.stderr
     # a grid killed by SIGTERM to its parent alone takes its workers with it: no orphan keeps the cores busy (the
