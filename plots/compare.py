@@ -172,7 +172,7 @@ def points(run: Run, x: str) -> tuple:
 
 
 def common_grid(runs, x: str) -> np.ndarray:
-    """Evenly spaced points from the smallest to the largest x, at the most common spacing of the runs."""
+    """Evenly spaced points from the smallest x towards the largest, at the median spacing of the runs' points."""
     xs = [points(r, x)[0] for r in runs]
     gaps = np.concatenate([np.diff(v) for v in xs if len(v) > 1] or [np.array([1.0])])
     step = float(np.median(gaps[gaps > 0])) if np.any(gaps > 0) else 1.0
