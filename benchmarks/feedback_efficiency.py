@@ -41,7 +41,9 @@ Output under --out:
   - results.md: per arm, the labels needed to reach the accuracy uniform reaches with the largest budget,
     and the final metrics; then the dissertation's two claims, each as a paired difference of final accuracy
     with its 95% stratified-bootstrap CI (rliable): (a) minmax k-means at 1000 labels against uniform at 1000,
-    (b) minmax k-means at 500 labels against uniform at 1000.
+    (b) minmax k-means at 500 labels against uniform at 1000; with king-of-the-hill arms, their paired
+    differences (king against uniform pairs, against no inferred labels, 3 inferred labels against 1). A paired
+    difference is over the seeds both cells have, and says so where that is fewer than either has.
 """
 
 import argparse
@@ -380,12 +382,15 @@ def in_claims(arm: str) -> bool:
 
 
 def paired(results: dict, a: tuple, b: tuple) -> str:
-    """Mean over seeds of final accuracy of cell a minus cell b (same seeds), with its 95% stratified-bootstrap CI
-    (rliable)."""
-    if not results.get(a) or len(results[a]) != len(results.get(b, [])):
+    """Mean over the seeds both cells have of cell a's final accuracy minus cell b's, with its 95%
+    stratified-bootstrap CI (rliable); "(n seeds)" follows where either cell has seeds the other lacks."""
+    a, b = results.get(a, {}), results.get(b, {})
+    common = sorted(set(a) & set(b))
+    if not common:
         return "-"
-    delta = np.array([ra[-1]["accuracy"] - rb[-1]["accuracy"] for ra, rb in zip(results[a], results[b])])
-    return "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *interval(delta))
+    delta = np.array([a[seed][-1]["accuracy"] - b[seed][-1]["accuracy"] for seed in common])
+    text = "{:+.3f} [{:+.3f}, {:+.3f}]".format(delta.mean(), *interval(delta))
+    return text if len(common) == len(a) == len(b) else f"{text} ({len(common)} seeds)"
 
 
 def claims(results: dict, envs) -> list:
@@ -408,8 +413,32 @@ def claims(results: dict, envs) -> list:
     return lines + [""]
 
 
+# king-of-the-hill's questions (docs/king-of-the-hill.md): the chain against uniform pairs at equal answers, and what
+# the inferred labels add (none, 1 and 3 per answer)
+KING_PAIRS = (("uniform_king", "uniform"), ("uniform_king", "uniform_king_cap0"), ("uniform_king_cap3", "uniform_king"))
+
+
+def king_comparisons(results: dict, envs, budgets) -> list:
+    """KING_PAIRS as paired differences at every budget where a king arm has cells (Markdown lines; none without)."""
+    rows = [(env, budget) for env in envs for budget in budgets if any((env, k, budget) in results for k in KING)]
+    if not rows:
+        return []
+    lines = [
+        "### King-of-the-hill",
+        "",
+        "Final held-out accuracy after the same number of answers, paired by seed, mean [95% bootstrap CI].",
+        "",
+        "| env | answers | " + " | ".join(f"{a} - {b}" for a, b in KING_PAIRS) + " |",
+        "|---|---|" + "---|" * len(KING_PAIRS),
+    ]
+    for env, budget in rows:
+        cells = [paired(results, (env, a, budget), (env, b, budget)) for a, b in KING_PAIRS]
+        lines.append(f"| {env} | {budget} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def report(results: dict, out: Path, arms, budgets) -> str:
-    """results[(env, arm, budget)] = list over seeds of row lists. Writes the figure, returns Markdown."""
+    """results[(env, arm, budget)] = {seed: rows}, seeds in order. Writes the figure, returns Markdown."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -421,7 +450,7 @@ def report(results: dict, out: Path, arms, budgets) -> str:
     for i, env in enumerate(envs):
         top = max(budgets)
         ref = results.get((env, "uniform", top))
-        target = float(np.mean([rows[-1]["accuracy"] for rows in ref])) if ref else float("nan")
+        target = float(np.mean([rows[-1]["accuracy"] for rows in ref.values()])) if ref else float("nan")
         lines += [
             f"### {env}",
             "",
@@ -434,7 +463,7 @@ def report(results: dict, out: Path, arms, budgets) -> str:
         for j, budget in enumerate(budgets):
             ax = axes[i, j]
             for arm in arms:
-                seeds = results.get((env, arm, budget))
+                seeds = list(results.get((env, arm, budget), {}).values())
                 if not seeds:
                     continue
                 x = np.array([r["labels_used"] for r in seeds[0]])
@@ -468,6 +497,7 @@ def report(results: dict, out: Path, arms, budgets) -> str:
         lines.append("")
     if {500, 1000} <= set(budgets):
         lines += claims(results, envs)
+    lines += king_comparisons(results, envs, budgets)
     fig.tight_layout()
     for ext in ("png", "pdf"):
         fig.savefig(out / f"accuracy.{ext}", dpi=130)
@@ -723,7 +753,7 @@ def main(argv=None) -> int:
                 f"({time.time() - start:.0f} s so far)",
                 file=sys.stderr,
             )
-    results = {cell: [by_seed[k] for k in sorted(by_seed)] for cell, by_seed in results.items()}  # paired by seed
+    results = {cell: dict(sorted(by_seed.items())) for cell, by_seed in results.items()}  # paired by seed
     text = report(results, opts.out, opts.arms, opts.budgets)
     (opts.out / "results.md").write_text(text + "\n")
     print(text)

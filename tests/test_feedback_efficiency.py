@@ -105,10 +105,12 @@ def test_default_grid_runs_every_arm_at_1000_and_the_claims_arms_at_500():
     assert len(fe.grid(fe.parse_args(["--every-budget"]))) == 2 * 5 * 2 * len(fe.DEFAULT_ARMS)
 
 
-def test_claims_are_paired_differences_against_uniform_at_1000():
-    def rows(accs):
-        return [[{"accuracy": a}] for a in accs]
+def rows(accs, seeds=None) -> dict:
+    """A cell's results: {seed: its one session's row}, for the given final accuracies."""
+    return {seed: [{"accuracy": a}] for seed, a in zip(seeds or range(len(accs)), accs)}
 
+
+def test_claims_are_paired_differences_against_uniform_at_1000():
     results = {
         ("walker_walk", "uniform", 1000): rows([0.80, 0.90, 0.85]),
         ("walker_walk", "minmax_kmeans", 1000): rows([0.82, 0.93, 0.86]),
@@ -118,6 +120,32 @@ def test_claims_are_paired_differences_against_uniform_at_1000():
     line = next(x for x in text.splitlines() if x.startswith("| walker_walk | minmax_kmeans |"))
     a, b = line.split(" | ")[2:4]
     assert a.startswith("+0.020 [+0.010, +0.030]") and b.startswith("-0.100 [-0.100, -0.100]")
+
+
+def test_a_paired_difference_pairs_seeds_by_name_and_counts_them_where_cells_differ():
+    results = {
+        ("walker_walk", "uniform", 100): rows([0.80, 0.90, 0.70], seeds=[0, 1, 2]),
+        ("walker_walk", "disagreement", 100): rows([0.95, 0.85, 0.60], seeds=[1, 2, 3]),
+    }
+    # seeds 1 and 2 only: 0.95 - 0.90 and 0.85 - 0.70, not position by position (0.95 - 0.80, ...)
+    assert fe.paired(results, *[("walker_walk", arm, 100) for arm in ("disagreement", "uniform")]).startswith(
+        "+0.100 [+0.050, +0.150] (2 seeds)"
+    )
+    assert fe.paired(results, ("walker_walk", "uniform", 100), ("walker_walk", "uniform", 40)) == "-"
+
+
+def test_king_arms_get_their_paired_table_and_other_grids_none():
+    results = {
+        ("walker_walk", "uniform", 1000): rows([0.90, 0.80]),
+        ("walker_walk", "uniform_king", 1000): rows([0.70, 0.75]),
+        ("walker_walk", "uniform_king_cap0", 1000): rows([0.60, 0.75]),
+    }
+    lines = fe.king_comparisons(results, ["walker_walk"], [500, 1000])
+    header = "| env | answers | uniform_king - uniform | uniform_king - uniform_king_cap0 | uniform_king_cap3 - "
+    assert lines[4] == header + "uniform_king |" and len(lines) == 8  # one row (the budget with king cells), then ""
+    assert lines[6].startswith("| walker_walk | 1000 | -0.125 [-0.200, -0.050] | +0.050 [+0.000, +0.100] | - |")
+    del results[("walker_walk", "uniform_king", 1000)], results[("walker_walk", "uniform_king_cap0", 1000)]
+    assert fe.king_comparisons(results, ["walker_walk"], [1000]) == []
 
 
 def test_protocol_is_deterministic_and_paired_across_selectors(linear_pool):
