@@ -105,16 +105,16 @@ def test_default_grid_runs_every_arm_at_1000_and_the_claims_arms_at_500():
     assert len(fe.grid(fe.parse_args(["--every-budget"]))) == 2 * 5 * 2 * len(fe.DEFAULT_ARMS)
 
 
-def rows(accs, seeds=None) -> dict:
+def cell(accs, seeds=None) -> dict:
     """A cell's results: {seed: its one session's row}, for the given final accuracies."""
     return {seed: [{"accuracy": a}] for seed, a in zip(seeds or range(len(accs)), accs)}
 
 
 def test_claims_are_paired_differences_against_uniform_at_1000():
     results = {
-        ("walker_walk", "uniform", 1000): rows([0.80, 0.90, 0.85]),
-        ("walker_walk", "minmax_kmeans", 1000): rows([0.82, 0.93, 0.86]),
-        ("walker_walk", "minmax_kmeans", 500): rows([0.70, 0.80, 0.75]),
+        ("walker_walk", "uniform", 1000): cell([0.80, 0.90, 0.85]),
+        ("walker_walk", "minmax_kmeans", 1000): cell([0.82, 0.93, 0.86]),
+        ("walker_walk", "minmax_kmeans", 500): cell([0.70, 0.80, 0.75]),
     }
     text = "\n".join(fe.claims(results, ["walker_walk"]))
     line = next(x for x in text.splitlines() if x.startswith("| walker_walk | minmax_kmeans |"))
@@ -124,8 +124,8 @@ def test_claims_are_paired_differences_against_uniform_at_1000():
 
 def test_a_paired_difference_pairs_seeds_by_name_and_counts_them_where_cells_differ():
     results = {
-        ("walker_walk", "uniform", 100): rows([0.80, 0.90, 0.70], seeds=[0, 1, 2]),
-        ("walker_walk", "disagreement", 100): rows([0.95, 0.85, 0.60], seeds=[1, 2, 3]),
+        ("walker_walk", "uniform", 100): cell([0.80, 0.90, 0.70], seeds=[0, 1, 2]),
+        ("walker_walk", "disagreement", 100): cell([0.95, 0.85, 0.60], seeds=[1, 2, 3]),
     }
     # seeds 1 and 2 only: 0.95 - 0.90 and 0.85 - 0.70, not position by position (0.95 - 0.80, ...)
     assert fe.paired(results, *[("walker_walk", arm, 100) for arm in ("disagreement", "uniform")]).startswith(
@@ -136,9 +136,9 @@ def test_a_paired_difference_pairs_seeds_by_name_and_counts_them_where_cells_dif
 
 def test_king_arms_get_their_paired_table_and_other_grids_none():
     results = {
-        ("walker_walk", "uniform", 1000): rows([0.90, 0.80]),
-        ("walker_walk", "uniform_king", 1000): rows([0.70, 0.75]),
-        ("walker_walk", "uniform_king_cap0", 1000): rows([0.60, 0.75]),
+        ("walker_walk", "uniform", 1000): cell([0.90, 0.80]),
+        ("walker_walk", "uniform_king", 1000): cell([0.70, 0.75]),
+        ("walker_walk", "uniform_king_cap0", 1000): cell([0.60, 0.75]),
     }
     lines = fe.king_comparisons(results, ["walker_walk"], [500, 1000])
     header = "| env | answers | uniform_king - uniform | uniform_king - uniform_king_cap0 | uniform_king_cap3 - "
