@@ -12,7 +12,7 @@ keeps BPref's ensemble (--ensemble pebble).
 import math
 import time
 from dataclasses import dataclass
-from typing import Annotated, Literal, NamedTuple, Optional
+from typing import Annotated, Literal, Optional
 
 import common  # noqa: F401  (sets MKL_CBWR before torch is imported)
 import numpy as np
@@ -24,12 +24,13 @@ import tyro
 from common import speed
 from common.checkpoint import Stateful
 from common.config import FeedbackArgs, from_preset, pretrain_end, resolve
-from common.env import EVAL_SEED_OFFSET, DMCEnv
+from common.env import EVAL_SEED_OFFSET, DMCEnv, evaluate
+from common.feedback import Queries, ask, label_capacity
 from common.harness import Progress, Run
 from common.logger import UpdateMetrics
 from common.metrics import reward_correlation
 from common.seeding import seed_everything
-from common.speed import fp32, to_device
+from common.speed import adam, fp32, to_device
 from common.teacher import EQUAL, Teacher
 
 # Numbers BPref hard-codes (docs/algorithm.md), named once
@@ -175,10 +176,6 @@ class DoubleQ(nn.Module):
     def forward(self, obs, act):
         x = torch.cat([obs, act], dim=-1)
         return self.q1(x), self.q2(x)
-
-
-def adam(params, lr: float) -> torch.optim.Adam:
-    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
@@ -508,15 +505,6 @@ class QueryPool(Stateful):
         return (self.slot - self.complete + np.arange(self.complete)) % self.slots
 
 
-class Queries(NamedTuple):
-    sa1: np.ndarray  # (n, H, D) segment 1: concat(s, a) per step
-    sa2: np.ndarray
-    r1: np.ndarray  # (n, H) true rewards, seen by the teacher only
-    r2: np.ndarray
-    at1: np.ndarray  # (n, 2) where segment 1 is in the pool: episode slot, first step (to render it)
-    at2: np.ndarray
-
-
 def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
     """n pairs of segments, episodes and start offsets uniform with replacement (BPref's draw order:
     episodes of segment 2, of segment 1, offsets of segment 2, of segment 1). With bpref_quirks a segment
@@ -527,71 +515,6 @@ def sample_uniform(pool: QueryPool, n: int, args: Args, rng) -> Queries:
     t2, t1 = (rng.integers(0, high, size=n)[:, None] + np.arange(args.segment) for _ in range(2))
     (sa1, r1, at1), (sa2, r2, at2) = (pool.segments(ep, t) for ep, t in ((ep1, t1), (ep2, t2)))
     return Queries(sa1, sa2, r1, r2, at1, at2)
-
-
-def chain_closure(answers: list, m: int) -> list:
-    """King-of-the-hill's inferred preferences: answers [(better, worse)] over m segments (a chain's strict answers)
-    -> [(better, worse, answers the inference rests on)] for every pair that a path of two or more answers orders
-    and no answer asked about, fewest answers first (then by segment order)."""
-    worse = [[] for _ in range(m)]
-    for better, loser in answers:
-        worse[better].append(loser)
-    asked = {frozenset(a) for a in answers}
-    out = []
-    for top in range(m):
-        depth, frontier = {top: 0}, [top]
-        for v in frontier:  # breadth first (the list grows as it is read): each segment below `top` at its fewest
-            for w in worse[v]:
-                if w not in depth:
-                    depth[w] = depth[v] + 1
-                    frontier.append(w)
-        out += [(top, w, d) for w, d in depth.items() if d >= 2 and frozenset((top, w)) not in asked]
-    return sorted(out, key=lambda t: (t[2], t[0], t[1]))
-
-
-def ask(queries: Queries, shown: Queries, pool, progress, teacher, labeller, args: Args, rng) -> tuple:
-    """The session's answers as labelled pairs (sa1, sa2, labels; the segments of `queries`, the labeller shown
-    `shown`) and how many of them were inferred. pairs: one answer per query. king: a chain of len(queries)
-    answers: the first champion is segment 1 of the first query, the k-th challenger segment 2 of the k-th query (the
-    selector's order); each answer is asked with the champion on the left, and a preferred challenger becomes the
-    champion. A skip or an 'equal' keeps the champion and orders nothing; at most king_inferred_per_answer
-    inferred labels per answer are kept, those resting on the fewest answers first."""
-    session = progress.sessions + 1
-    if args.feedback_mode == "pairs":
-        kept, labels = labeller.label(shown, pool, session, progress.step, teacher, rng)
-        return queries.sa1[kept], queries.sa2[kept], labels, 0
-    n = len(queries.sa1)
-    chain = [(0, 0)] + [(1, k) for k in range(n)]  # (side, query) of each segment: the first champion, the challengers
-    champion, pairs, answers = 0, [], []
-    for k in range(1, n + 1):
-        one = chain_pair(shown, chain[champion], chain[k])
-        kept, labels = labeller.label(one, pool, session, progress.step, teacher, rng, first=k - 1, total=n)
-        if len(kept):
-            pairs.append((champion, k, int(labels[0])))
-            if labels[0] in (0, 1):  # 'equal' (EQUAL) orders nothing
-                answers.append((champion, k) if labels[0] == 0 else (k, champion))
-                champion = k if labels[0] == 1 else champion
-    inferred = chain_closure(answers, n + 1)[: int(args.king_inferred_per_answer * n)]
-    pairs += [(better, worse, 0) for better, worse, _ in inferred]  # label 0: segment 1 preferred
-    if inferred:  # a label store keeps them, marked inferred, after the session's answers
-        shown_pairs = [chain_pair(shown, chain[a], chain[b]) for a, b, _ in inferred]
-        labeller.record_inferred(Queries(*map(np.concatenate, zip(*shown_pairs))), pool, session, progress.step, n)
-    segment = [queries[side][i] for side, i in chain]
-    sa1 = np.stack([segment[a] for a, _, _ in pairs]) if pairs else queries.sa1[:0]
-    sa2 = np.stack([segment[b] for _, b, _ in pairs]) if pairs else queries.sa2[:0]
-    return sa1, sa2, np.array([label for _, _, label in pairs], np.int64), len(inferred)
-
-
-def label_capacity(args: Args) -> int:
-    """The labels a run can store: one per answer, and with --feedback-mode king the inferred ones besides."""
-    king = args.feedback_mode == "king"
-    return args.max_feedback + (int(args.king_inferred_per_answer * args.max_feedback) if king else 0)
-
-
-def chain_pair(q: Queries, a: tuple, b: tuple) -> Queries:
-    """One query: segment a against segment b, each (side, index) of q (side 0: segment 1, 1: segment 2)."""
-    (sa, i), (sb, j) = a, b
-    return Queries(*(q[k + s][x : x + 1] for k in (0, 2, 4) for s, x in ((sa, i), (sb, j))))
 
 
 # ==================================== VARIANT: QUERY SELECTION: begin ====================================
@@ -671,21 +594,6 @@ def sac_batch(buffer: ReplayBuffer, model: RewardEnsemble, pool: QueryPool, prog
 
 
 # ==================================== VARIANT: SAC BATCH: end ============================================
-
-
-def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
-    """Mean and std of the true return of `episodes` episodes of the deterministic policy tanh(mu); with `video`
-    the first episode's frames (else None)."""
-    returns, frames = [], [] if video else None
-    for episode in range(episodes):
-        obs, done, total = env.reset(), False, 0.0
-        while not done:
-            if video and episode == 0:
-                frames.append(env.render())  # rendering reads the state only: the returns are the same
-            obs, reward, done = env.step(agent.act(obs, deterministic=True))
-            total += reward
-        returns.append(total)
-    return float(np.mean(returns)), float(np.std(returns)), None if frames is None else np.stack(frames)
 
 
 def main(args: Args) -> dict:

@@ -27,12 +27,12 @@ import tyro
 from common import speed
 from common.checkpoint import Stateful
 from common.config import RunArgs, from_preset, pretrain_end, resolve
-from common.env import EVAL_SEED_OFFSET, DMCEnv
+from common.env import EVAL_SEED_OFFSET, DMCEnv, evaluate
 from common.harness import Progress, Run
 from common.logger import UpdateMetrics
 from common.rundir import save_torch
 from common.seeding import seed_everything
-from common.speed import fp32, to_device
+from common.speed import adam, fp32, to_device
 
 RELABEL_CHUNK, KNN_CHUNK = 4096, 32768  # rows per pass (pebble_uniform.py; RELABEL_CHUNK unused without feedback)
 
@@ -141,10 +141,6 @@ class DoubleQ(nn.Module):
     def forward(self, obs, act):
         x = torch.cat([obs, act], dim=-1)
         return self.q1(x), self.q2(x)
-
-
-def adam(params, lr: float) -> torch.optim.Adam:
-    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
@@ -328,21 +324,6 @@ def pretrain_update(agent: SAC, buffer: ReplayBuffer, stats: RunningStd, args: A
 # ----------------------------------------------------------------------------------------------
 # Main loop: PEBBLE's timeline without feedback
 # ----------------------------------------------------------------------------------------------
-def evaluate(env: DMCEnv, agent: SAC, episodes: int, video: bool = False) -> tuple:
-    """Mean and std of the true return of `episodes` episodes of the deterministic policy tanh(mu); with `video`
-    the first episode's frames (else None)."""
-    returns, frames = [], [] if video else None
-    for episode in range(episodes):
-        obs, done, total = env.reset(), False, 0.0
-        while not done:
-            if video and episode == 0:
-                frames.append(env.render())  # rendering reads the state only: the returns are the same
-            obs, reward, done = env.step(agent.act(obs, deterministic=True))
-            total += reward
-        returns.append(total)
-    return float(np.mean(returns)), float(np.std(returns)), None if frames is None else np.stack(frames)
-
-
 def main(args: Args) -> dict:
     args = resolve(args)
     run = Run(args, __file__)  # every flag is checked (one-line errors) before anything runs

@@ -114,6 +114,22 @@ class DMCEnv:
         self._env.task.random.set_state(state["task_random"])
 
 
+def evaluate(env: DMCEnv, agent, episodes: int, video: bool = False) -> tuple:
+    """Mean and std of the true return of `episodes` episodes of an agent's deterministic policy
+    (its act with deterministic=True: SAC's tanh(mu), PPO's mean); with `video` the first episode's frames
+    (else None)."""
+    returns, frames = [], [] if video else None
+    for episode in range(episodes):
+        obs, done, total = env.reset(), False, 0.0
+        while not done:
+            if video and episode == 0:
+                frames.append(env.render())  # rendering reads the state only: the returns are the same
+            obs, reward, done = env.step(agent.act(obs, deterministic=True))
+            total += reward
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns)), None if frames is None else np.stack(frames)
+
+
 def random_policy_returns(name: str, seeds, episodes: int) -> list:
     """True returns of uniformly random actions on the scripts' evaluation env of each seed (seed + 1,000,000):
     the floor a learning curve is read against (benchmarks/learning.py, tests/test_learning.py)."""

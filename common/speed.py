@@ -129,6 +129,11 @@ def apply(args, agent, reward_model=None) -> None:
         compile_methods(reward_model, ("member_rewards",), dynamic=True)
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """torch Adam with its fused step: one kernel over all the parameters (docs/speed.md)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def to_device(x, device: torch.device) -> torch.Tensor:
     """A host array on the training device. On CUDA through pinned memory without blocking: the copy is queued
     behind the work already on the stream and the host goes on, so an env step costs no round trip but the

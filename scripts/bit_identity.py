@@ -26,6 +26,11 @@ SMALL = (
     "--num-eval-episodes 1"
 ).split()
 FEEDBACK = {"--num-interact", "--max-feedback", "--reward-batch", "--reward-update"}
+PPO_SMALL = (  # pref_ppo.py's: six envs, rollouts of 100 steps, sessions at 6000 and 12000 (tests/test_pref_ppo.py's)
+    "--n-envs 6 --n-steps 100 --num-unsup-steps 6000 --num-train-steps 18000 --max-feedback 10 --reward-batch 5 "
+    "--num-interact 6000 --n-epochs 2 --unsup-epochs 2 --hidden-dim 64 --reward-update 20 --eval-frequency 6000 "
+    "--num-eval-episodes 1"
+).split()
 # what each case runs: its script and the flags beyond the small set (the ensembles and bf16 cover the speed kernels)
 CASES = {
     "pebble_uniform": ("pebble_uniform.py", []),
@@ -38,12 +43,19 @@ CASES = {
     "sac_true_reward": ("sac_true_reward.py", []),
     "uniform_literal": ("pebble_uniform.py", ["--ensemble", "diverse-literal"]),
     "uniform_bf16": ("pebble_uniform.py", ["--precision", "bf16", "--ensemble", "diverse"]),
+    "uniform_king": ("pebble_uniform.py", ["--feedback-mode", "king"]),
+    "pebble_qpa": ("pebble_qpa.py", []),
+    "pebble_surf": ("pebble_surf.py", ["--reward-update-iters", "50", "--inv-label-ratio", "3"]),  # as its tests
+    "pebble_rune": ("pebble_rune.py", []),
+    "pref_ppo": ("pref_ppo.py", []),
 }
 TIMING = {"duration", "sps", "wall_time", "select_time", "train_time", "relabel_time"}
 TABLES = ("train.csv", "eval.csv", "sessions.csv")
 
 
 def flags(script: str) -> list:
+    if script == "pref_ppo.py":
+        return list(PPO_SMALL)
     if script != "sac_true_reward.py":
         return list(SMALL)
     pairs = zip(SMALL[::2], SMALL[1::2])

@@ -21,6 +21,9 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+from bit_identity import checkout  # noqa: E402
+
 SCRIPT = ROOT / "pebble_uniform.py"
 
 # name: (what the break does, text in the script, its replacement). Each text must occur exactly once.
@@ -67,11 +70,6 @@ MUTANTS = {
         "relabelling skips the newest transition",
         "e = min(s + chunk, self.size)",
         "e = min(s + chunk, self.size - 1)",
-    ),
-    "eval_stochastic": (
-        "stochastic actions in evaluation",
-        "agent.act(obs, deterministic=True)",
-        "agent.act(obs, deterministic=False)",
     ),
     "train_deterministic": (
         "deterministic actions in training",
@@ -246,8 +244,8 @@ RIVAL_MUTANTS = {
     "surf_teacher_sees_margins": (
         "SURF's teacher judges the widened segments",
         "pebble_surf.py",
-        "kept, labels = labeller.label(shown, pool,",
-        "kept, labels = labeller.label(queries, pool,",
+        "ask(queries, shown, pool, progress, teacher, labeller, args, rng)",
+        "ask(queries, queries, pool, progress, teacher, labeller, args, rng)",
         "test_surf_session",
     ),
     "surf_unlabelled_index_off": (
@@ -273,33 +271,56 @@ RIVAL_MUTANTS = {
     ),
 }
 
-# king-of-the-hill's chain (the shared code of every script, tested on pebble_uniform.py): name: (what the break
-# does, text, replacement), tested by tests/test_king.py's fast tests on the copy (CLEANPEBBLE_KING_SCRIPT)
+# king-of-the-hill's budget accounting (the shared code of every script, tested on pebble_uniform.py): name: (what the
+# break does, text, replacement), tested by tests/test_king.py's fast tests on the copy (CLEANPEBBLE_KING_SCRIPT)
 KING_MUTANTS = {
-    "king_champion_never_changes": (
-        "a preferred challenger does not become the champion",
-        "champion = k if labels[0] == 1 else champion",
-        "champion = champion",
-    ),
-    "king_infers_through_equals": (
-        "an 'equal' answer orders the challenger above the champion",
-        "if labels[0] in (0, 1):  # 'equal' (EQUAL) orders nothing",
-        "if True:",
-    ),
-    "king_cap_longest_first": (
-        "the cap keeps the inferences resting on the most answers",
-        "return sorted(out, key=lambda t: (t[2], t[0], t[1]))",
-        "return sorted(out, key=lambda t: (-t[2], t[0], t[1]))",
-    ),
-    "king_closure_skips_two_answer_paths": (
-        "paths of two answers infer nothing",
-        "if d >= 2 and frozenset((top, w)) not in asked",
-        "if d >= 3 and frozenset((top, w)) not in asked",
-    ),
     "king_budget_counts_inferred": (
         "the inferred labels count as answers given",
         "progress.labeled_feedback += len(labels) - inferred  # answers that gave a label",
         "progress.labeled_feedback += len(labels)",
+    ),
+}
+# breaks of the helpers in common/ that every script calls: name: (what the break does, the file, text, replacement,
+# the tests that must fail), tested in a copy of the tree (the scripts import common/ from beside them)
+KING_TESTS, BASELINE_TIMELINE = (
+    ["tests/test_king.py", "-m", "not slow"],
+    ["tests/test_timeline.py", "-k", "pebble_uniform"],
+)
+COMMON_MUTANTS = {
+    "eval_stochastic": (
+        "stochastic actions in evaluation",
+        "common/env.py",
+        "agent.act(obs, deterministic=True)",
+        "agent.act(obs, deterministic=False)",
+        BASELINE_TIMELINE,
+    ),
+    "king_champion_never_changes": (
+        "a preferred challenger does not become the champion",
+        "common/feedback.py",
+        "champion = k if labels[0] == 1 else champion",
+        "champion = champion",
+        KING_TESTS,
+    ),
+    "king_infers_through_equals": (
+        "an 'equal' answer orders the challenger above the champion",
+        "common/feedback.py",
+        "if labels[0] in (0, 1):  # 'equal' (EQUAL) orders nothing",
+        "if True:",
+        KING_TESTS,
+    ),
+    "king_cap_longest_first": (
+        "the cap keeps the inferences resting on the most answers",
+        "common/feedback.py",
+        "return sorted(out, key=lambda t: (t[2], t[0], t[1]))",
+        "return sorted(out, key=lambda t: (-t[2], t[0], t[1]))",
+        KING_TESTS,
+    ),
+    "king_closure_skips_two_answer_paths": (
+        "paths of two answers infer nothing",
+        "common/feedback.py",
+        "if d >= 2 and frozenset((top, w)) not in asked",
+        "if d >= 3 and frozenset((top, w)) not in asked",
+        KING_TESTS,
     ),
 }
 
@@ -379,26 +400,32 @@ PPO_SCRIPT = ROOT / "pref_ppo.py"
 
 
 def job(name: str, tmp: Path) -> tuple:
-    """Writes the mutant's copies under tmp; returns the pytest arguments and environment that test it."""
+    """Writes the mutant's copies under tmp; returns the pytest arguments, environment and folder that test it."""
+    if name in COMMON_MUTANTS:
+        _, where, old, new, tests = COMMON_MUTANTS[name]
+        tree = tmp / f"tree-{name}"
+        checkout(None, tree)  # the working tree's files
+        (tree / where).write_text(replaced((ROOT / where).read_text(), old, new, name, where))
+        return tests, {}, tree
     if name in PPO_MUTANTS:
         path = tmp / PPO_SCRIPT.name
         _, old, new = PPO_MUTANTS[name]
         path.write_text(replaced(PPO_SCRIPT.read_text(), old, new, name, PPO_SCRIPT.name))
-        return ["tests/test_pref_ppo.py", "-m", "not slow"], dict(CLEANPEBBLE_PPO_SCRIPT=str(path))
+        return ["tests/test_pref_ppo.py", "-m", "not slow"], dict(CLEANPEBBLE_PPO_SCRIPT=str(path)), ROOT
     if name in KING_MUTANTS:
         path = tmp / SCRIPT.name
         _, old, new = KING_MUTANTS[name]
         path.write_text(replaced(SCRIPT.read_text(), old, new, name, SCRIPT.name))
-        return ["tests/test_king.py", "-m", "not slow"], dict(CLEANPEBBLE_KING_SCRIPT=str(path))
+        return KING_TESTS, dict(CLEANPEBBLE_KING_SCRIPT=str(path)), ROOT
     if name in MUTANTS:
         path = tmp / SCRIPT.name
         path.write_text(apply(SCRIPT.read_text(), name))
-        return ["tests/test_timeline.py", "-k", "pebble_uniform"], dict(CLEANPEBBLE_TIMELINE_SCRIPT=str(path))
+        return BASELINE_TIMELINE, dict(CLEANPEBBLE_TIMELINE_SCRIPT=str(path)), ROOT
     _, script, old, new, tests = RIVAL_MUTANTS[name]
     for rival in RIVALS:
         source = (ROOT / rival).read_text()
         (tmp / rival).write_text(replaced(source, old, new, name, rival) if rival == script else source)
-    return ["tests/test_rivals.py", "-k", tests], dict(CLEANPEBBLE_RIVALS_DIR=str(tmp))
+    return ["tests/test_rivals.py", "-k", tests], dict(CLEANPEBBLE_RIVALS_DIR=str(tmp)), ROOT
 
 
 def main() -> int:
@@ -406,7 +433,11 @@ def main() -> int:
     parser.add_argument("names", nargs="*", help="mutants to run (default: all)")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     opts = parser.parse_args()
-    what = {k: v[0] for table in (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS) for k, v in table.items()}
+    what = {
+        k: v[0]
+        for table in (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS, COMMON_MUTANTS)
+        for k, v in table.items()
+    }
     if opts.list:
         for name, text in what.items():
             print(f"{name:38s} {text}")
@@ -421,10 +452,10 @@ def main() -> int:
     survivors = []
     for name in names:
         with tempfile.TemporaryDirectory() as tmp:
-            tests, env = job(name, Path(tmp))
+            tests, env, cwd = job(name, Path(tmp))
             proc = subprocess.run(
                 [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
-                cwd=ROOT,
+                cwd=cwd,
                 env=dict(os.environ, **env),
                 capture_output=True,
                 text=True,

@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from common import feedback
 from common.harness import Progress
 from common.human import LabelStore
 from common.teacher import EQUAL
@@ -30,12 +31,12 @@ ANSWER = {"left": 0, "right": 1, "equal": EQUAL}
 
 
 def test_the_closure_of_hand_made_chains():
-    assert pu.chain_closure([(0, 1), (0, 2), (0, 3)], 4) == []  # the champion always wins: a star, nothing implied
+    assert feedback.chain_closure([(0, 1), (0, 2), (0, 3)], 4) == []  # the champion always wins: a star, nothing implied
     # every challenger wins: 3 > 2 > 1 > 0, so every pair is ordered; fewest answers first
-    assert pu.chain_closure([(1, 0), (2, 1), (3, 2)], 4) == [(2, 0, 2), (3, 1, 2), (3, 0, 3)]
+    assert feedback.chain_closure([(1, 0), (2, 1), (3, 2)], 4) == [(2, 0, 2), (3, 1, 2), (3, 0, 3)]
     # 0 beats 1, then 2 beats 0 and 3: 2 > 1 through 0; 3 and 1 stay unordered
-    assert pu.chain_closure([(0, 1), (2, 0), (2, 3)], 4) == [(2, 1, 2)]
-    assert pu.chain_closure([], 3) == []
+    assert feedback.chain_closure([(0, 1), (2, 0), (2, 3)], 4) == [(2, 1, 2)]
+    assert feedback.chain_closure([], 3) == []
 
 
 class Scripted:
@@ -130,8 +131,8 @@ def test_the_budget_counts_answers_asked_and_the_buffer_holds_the_inferred_label
     env = SimpleNamespace(episode_length=20, obs_dim=1, act_dim=1, state_dim=0)
     args = pu.resolve(pu.Args(env="walker_walk", segment=3, max_feedback=8, feedback_mode="king"))
     args = dataclasses.replace(args, king_inferred_per_answer=1.0, reward_update=1)
-    assert pu.label_capacity(args) == 16 and pu.label_capacity(dataclasses.replace(args, feedback_mode="pairs")) == 8
-    pool, prefs = pu.reward_data(env, None, pu.label_capacity(args), False, args, pu.torch.device("cpu"))
+    assert feedback.label_capacity(args) == 16 and feedback.label_capacity(dataclasses.replace(args, feedback_mode="pairs")) == 8
+    pool, prefs = pu.reward_data(env, None, feedback.label_capacity(args), False, args, pu.torch.device("cpu"))
     for t in range(40):
         pool.add(np.array([t % 7]), np.array([0.0]), float(t % 5), t % 20 == 19)
     model = pu.RewardEnsemble(2, args, pu.torch.device("cpu"))

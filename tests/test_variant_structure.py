@@ -89,7 +89,6 @@ def test_sac_true_reward_shares_the_baseline_code_verbatim():
         "knn_distance",
         "RunningStd",
         "pretrain_update",
-        "evaluate",
         "mlp",
         "orthogonal_init",
     } <= shared
@@ -98,11 +97,10 @@ def test_sac_true_reward_shares_the_baseline_code_verbatim():
 
 
 # what pref_ppo.py shares with the baseline: the reward model, teacher, query pool, uniform selection, the feedback
-# session (with king-of-the-hill and the labeller) and the evaluation
+# session (king-of-the-hill, the labeller and the evaluation are common/'s: common/feedback.py, common/env.py)
 PPO_SHARED = {"knn_distance", "RunningStd", "reward_member", "RewardEnsemble", "preference_loss", "PreferenceBuffer"}
-PPO_SHARED |= {"train_reward_epoch", "QueryPool", "Queries", "sample_uniform", "chain_closure", "ask", "chain_pair"}
-PPO_SHARED |= {"label_capacity", "validate_selection", "select_queries", "reward_data", "train_reward"}
-PPO_SHARED |= {"feedback_session", "optimise", "evaluate"}
+PPO_SHARED |= {"train_reward_epoch", "QueryPool", "sample_uniform", "validate_selection", "select_queries"}
+PPO_SHARED |= {"reward_data", "train_reward", "feedback_session", "optimise"}
 
 
 def test_pref_ppo_shares_the_baseline_reward_learning_verbatim():
@@ -143,8 +141,8 @@ def test_the_sync_tool_carries_a_shared_change_and_keeps_the_variant_regions():
         assert "LOG_STD_MIN, LOG_STD_MAX = -6.0, 2.0" in new and "LOG_STD_MIN, LOG_STD_MAX = -5.0" not in new
         assert tool.synced_variant(base, new, script) == src  # regions and docstring are the variant's own
     sac = (ROOT / "sac_true_reward.py").read_text()
-    new = tool.synced_sac(changed.replace("def adam(params", "def adam(params "), sac)
-    assert "def adam(params " in new and new.count("def main(") == 1 and "snapshot_every" in new
+    new = tool.synced_sac(changed.replace("def optimise(opt", "def optimise(opt "), sac)
+    assert "def optimise(opt " in new and new.count("def main(") == 1 and "snapshot_every" in new
     assert tool.synced_sac(base, new) == sac
     ppo = (ROOT / "pref_ppo.py").read_text()
     new = tool.synced_sac(base.replace("def optimise(opt", "def optimise(opt "), ppo, "pref_ppo.py")
@@ -170,8 +168,10 @@ def test_every_mutant_of_scripts_mutants_py_still_finds_its_text_once(tmp_path):
     spec = importlib.util.spec_from_file_location("mutants", ROOT / "scripts" / "mutants.py")
     mutants = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mutants)
-    for name in [*mutants.MUTANTS, *mutants.RIVAL_MUTANTS, *mutants.KING_MUTANTS, *mutants.PPO_MUTANTS]:
-        tests, _ = mutants.job(name, tmp_path)  # raises SystemExit naming the mutant if its text is not there once
+    tables = (mutants.MUTANTS, mutants.RIVAL_MUTANTS, mutants.KING_MUTANTS, mutants.PPO_MUTANTS, mutants.COMMON_MUTANTS)
+    for name in [name for table in tables for name in table]:
+        (tmp_path / name).mkdir()
+        tests, _, _ = mutants.job(name, tmp_path / name)  # SystemExit naming the mutant if its text is not there once
         assert tests[0] in (
             "tests/test_timeline.py",
             "tests/test_rivals.py",
