@@ -44,6 +44,8 @@ Output under --out:
     (b) minmax k-means at 500 labels against uniform at 1000; with king-of-the-hill arms, their paired
     differences (king against uniform pairs, against no inferred labels, 3 inferred labels against 1). A paired
     difference is over the seeds both cells have, and says so where that is fewer than either has.
+The figure and results.md cover every cell under --out, so a second task or teacher arm run into the same folder
+(say --env quadruped_walk after walker_walk) keeps the first one's tables.
 """
 
 import argparse
@@ -629,6 +631,17 @@ def number(text: str):
         return float(text)
 
 
+def cells_in(out: Path) -> list:
+    """(env, arm, budget, seed) of every cell file under out, as cell_path names them."""
+    found = []
+    for path in sorted(out.glob("*/*_feedback*_seed*.csv")):
+        arm, _, rest = path.stem.rpartition("_feedback")
+        budget, _, seed = rest.partition("_seed")
+        if arm in ARMS and budget.isdigit() and seed.isdigit():
+            found.append((path.parent.name, arm, int(budget), int(seed)))
+    return found
+
+
 def write_cell(path: Path, rows: list) -> None:
     """The CSV of a finished cell, whole or absent: a killed grid resumes cleanly."""
     path.parent.mkdir(exist_ok=True)
@@ -707,7 +720,8 @@ def main(argv=None) -> int:
         print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
     results = {}  # (env, arm, budget) -> {seed: rows}
     cells = grid(opts)
-    for cell in cells:  # a rerun into the same --out keeps the cells it finished (their CSV files)
+    others = [cell for cell in cells_in(opts.out) if cell not in set(cells)]  # another task's or arm's, say
+    for cell in cells + others:  # a rerun into the same --out keeps the cells it finished (their CSV files)
         rows = read_cell(cell_path(opts.out, *cell))
         if rows:
             results.setdefault(cell[:3], {})[cell[3]] = rows
@@ -754,7 +768,8 @@ def main(argv=None) -> int:
                 file=sys.stderr,
             )
     results = {cell: dict(sorted(by_seed.items())) for cell, by_seed in results.items()}  # paired by seed
-    text = report(results, opts.out, opts.arms, opts.budgets)
+    arms = [*opts.arms, *(arm for arm in ARMS if arm not in opts.arms and arm in {c[1] for c in others})]
+    text = report(results, opts.out, arms, sorted({*opts.budgets, *(c[2] for c in others)}))  # every cell in --out
     (opts.out / "results.md").write_text(text + "\n")
     print(text)
     print(f"total {time.time() - start:.0f} s", file=sys.stderr)

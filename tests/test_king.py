@@ -31,7 +31,7 @@ ANSWER = {"left": 0, "right": 1, "equal": EQUAL}
 
 
 def test_the_closure_of_hand_made_chains():
-    assert feedback.chain_closure([(0, 1), (0, 2), (0, 3)], 4) == []  # the champion always wins: a star, nothing implied
+    assert feedback.chain_closure([(0, 1), (0, 2), (0, 3)], 4) == []  # the champion always wins: a star, no inference
     # every challenger wins: 3 > 2 > 1 > 0, so every pair is ordered; fewest answers first
     assert feedback.chain_closure([(1, 0), (2, 1), (3, 2)], 4) == [(2, 0, 2), (3, 1, 2), (3, 0, 3)]
     # 0 beats 1, then 2 beats 0 and 3: 2 > 1 through 0; 3 and 1 stay unordered
@@ -131,7 +131,8 @@ def test_the_budget_counts_answers_asked_and_the_buffer_holds_the_inferred_label
     env = SimpleNamespace(episode_length=20, obs_dim=1, act_dim=1, state_dim=0)
     args = pu.resolve(pu.Args(env="walker_walk", segment=3, max_feedback=8, feedback_mode="king"))
     args = dataclasses.replace(args, king_inferred_per_answer=1.0, reward_update=1)
-    assert feedback.label_capacity(args) == 16 and feedback.label_capacity(dataclasses.replace(args, feedback_mode="pairs")) == 8
+    pairs = dataclasses.replace(args, feedback_mode="pairs")
+    assert feedback.label_capacity(args) == 16 and feedback.label_capacity(pairs) == 8
     pool, prefs = pu.reward_data(env, None, feedback.label_capacity(args), False, args, pu.torch.device("cpu"))
     for t in range(40):
         pool.add(np.array([t % 7]), np.array([0.0]), float(t % 5), t % 20 == 19)
