@@ -720,7 +720,7 @@ def main(argv=None) -> int:
         print(f"pools made in {time.time() - start:.0f} s", file=sys.stderr)
     results = {}  # (env, arm, budget) -> {seed: rows}
     cells = grid(opts)
-    others = [cell for cell in cells_in(opts.out) if cell not in set(cells)]  # another task's or arm's, say
+    others = sorted(set(cells_in(opts.out)) - set(cells))  # another task's or arm's, say
     for cell in cells + others:  # a rerun into the same --out keeps the cells it finished (their CSV files)
         rows = read_cell(cell_path(opts.out, *cell))
         if rows:
@@ -768,8 +768,9 @@ def main(argv=None) -> int:
                 file=sys.stderr,
             )
     results = {cell: dict(sorted(by_seed.items())) for cell, by_seed in results.items()}  # paired by seed
-    arms = [*opts.arms, *(arm for arm in ARMS if arm not in opts.arms and arm in {c[1] for c in others})]
-    text = report(results, opts.out, arms, sorted({*opts.budgets, *(c[2] for c in others)}))  # every cell in --out
+    other_arms, other_budgets = {c[1] for c in others} - set(opts.arms), {c[2] for c in others} - set(opts.budgets)
+    arms = [*opts.arms, *(arm for arm in ARMS if arm in other_arms)]  # every cell in --out, the invocation's first
+    text = report(results, opts.out, arms, [*opts.budgets, *sorted(other_budgets)])
     (opts.out / "results.md").write_text(text + "\n")
     print(text)
     print(f"total {time.time() - start:.0f} s", file=sys.stderr)

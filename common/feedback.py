@@ -56,7 +56,7 @@ def chain_pair(q, a: tuple, b: tuple):
     """One query (of q's type, a script's Queries): segment a against segment b, each (side, index) of q (side 0:
     segment 1, 1: segment 2)."""
     (sa, i), (sb, j) = a, b
-    return type(q)(*(q[k + s][x : x + 1] for k in (0, 2, 4) for s, x in ((sa, i), (sb, j))))
+    return Queries(*(q[k + s][x : x + 1] for k in (0, 2, 4) for s, x in ((sa, i), (sb, j))))
 
 
 def ask_chain(queries, shown, pool, session: int, step: int, teacher, labeller, per_answer: float, rng) -> tuple:
@@ -80,7 +80,7 @@ def ask_chain(queries, shown, pool, session: int, step: int, teacher, labeller, 
     pairs += [(better, worse, 0) for better, worse, _ in inferred]  # label 0: segment 1 preferred
     if inferred:  # a label store keeps them, marked inferred, after the session's answers
         shown_pairs = [chain_pair(shown, chain[a], chain[b]) for a, b, _ in inferred]
-        labeller.record_inferred(type(shown)(*map(np.concatenate, zip(*shown_pairs))), pool, session, step, n)
+        labeller.record_inferred(Queries(*map(np.concatenate, zip(*shown_pairs))), pool, session, step, n)
     segment = [queries[side][i] for side, i in chain]
     sa1 = np.stack([segment[a] for a, _, _ in pairs]) if pairs else queries.sa1[:0]
     sa2 = np.stack([segment[b] for _, b, _ in pairs]) if pairs else queries.sa2[:0]

@@ -397,6 +397,7 @@ PPO_MUTANTS = {
     ),
 }
 PPO_SCRIPT = ROOT / "pref_ppo.py"
+TABLES = (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS, COMMON_MUTANTS)  # every mutant, by where it goes
 
 
 def job(name: str, tmp: Path) -> tuple:
@@ -433,11 +434,7 @@ def main() -> int:
     parser.add_argument("names", nargs="*", help="mutants to run (default: all)")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     opts = parser.parse_args()
-    what = {
-        k: v[0]
-        for table in (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS, COMMON_MUTANTS)
-        for k, v in table.items()
-    }
+    what = {k: v[0] for table in TABLES for k, v in table.items()}
     if opts.list:
         for name, text in what.items():
             print(f"{name:38s} {text}")

@@ -152,9 +152,9 @@ def test_a_report_covers_every_cell_in_out_not_only_the_invocations(tmp_path):
     """A second task run into the same --out keeps the first task's tables (results.md once had only the second)."""
     out, header = tmp_path / "out", "session,labels_used,accuracy,pearson,spearman,logloss,diversity,return_gap"
     for env, accs in (("walker_walk", (0.9, 0.8, 0.7, 0.7)), ("quadruped_walk", (0.6, 0.7, 0.6, 0.5))):
+        (out / env).mkdir(parents=True)
         for arm, seed, acc in zip(("uniform", "uniform", "uniform_king", "uniform_king"), (0, 1, 0, 1), accs):
             row = dict(zip(header.split(","), (1, 1000, acc, 0.5, 0.5, 0.6, 40.0, 9.0)), select_time=0.0)
-            (out / env).mkdir(parents=True, exist_ok=True)
             fe.write_cell(fe.cell_path(out, env, arm, 1000, seed), [row])
     argv = ["--env", "quadruped_walk", "--arms", "uniform", "--budgets", "1000", "--seeds", "2", "--report"]
     assert fe.main([*argv, "--out", str(out), "--data", str(tmp_path / "data")]) == 0

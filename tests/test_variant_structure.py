@@ -168,8 +168,7 @@ def test_every_mutant_of_scripts_mutants_py_still_finds_its_text_once(tmp_path):
     spec = importlib.util.spec_from_file_location("mutants", ROOT / "scripts" / "mutants.py")
     mutants = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mutants)
-    tables = (mutants.MUTANTS, mutants.RIVAL_MUTANTS, mutants.KING_MUTANTS, mutants.PPO_MUTANTS, mutants.COMMON_MUTANTS)
-    for name in [name for table in tables for name in table]:
+    for name in [name for table in mutants.TABLES for name in table]:
         (tmp_path / name).mkdir()
         tests, _, _ = mutants.job(name, tmp_path / name)  # SystemExit naming the mutant if its text is not there once
         assert tests[0] in (
