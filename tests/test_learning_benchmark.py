@@ -236,7 +236,7 @@ def test_the_grid_archives_each_run_as_it_finishes(tmp_path, monkeypatch):
     monkeypatch.setattr(learning, "run_one", run_one)
     assert learning.main(argv) == 1
     first, second = learning.planned(parse(*argv))
-    assert ran == [1, 2] and (first.kept / "DONE").exists() and not second.kept.exists()
+    assert sorted(ran) == [1, 2] and (first.kept / "DONE").exists() and not second.kept.exists()  # 2 workers: any order
     kept = sorted(p.name for p in first.kept.iterdir())  # SAC on the true reward: no sessions, no reward model
     assert kept == sorted(["DONE", "config.json", "eval.csv", learning.HELDOUT])
     assert (first.kept / "eval.csv").read_bytes() == (first.run_dir / "eval.csv").read_bytes()
