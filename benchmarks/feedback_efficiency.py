@@ -49,6 +49,7 @@ The figure and results.md cover every cell under --out, so a second task or teac
 """
 
 import argparse
+import hashlib
 import concurrent.futures
 import csv
 import dataclasses
@@ -70,7 +71,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import pebble_uniform as base  # noqa: E402  (shared code: QueryPool, sample_uniform, Actor)
-from common import BF16_SLOW, glibc, native_bf16, speed  # noqa: E402
+from common import BF16_SLOW, cpu_kind, glibc, native_bf16, speed  # noqa: E402
 from common.env import DMCEnv  # noqa: E402
 from common.files import atomic_write  # noqa: E402
 from common.harness import Progress  # noqa: E402
@@ -169,6 +170,7 @@ def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
     data = dict(inputs=np.stack(inputs), rewards=np.stack(rewards), obs_dim=env.obs_dim, act_dim=env.act_dim)
     provenance = dict(
         command=cmd,
+        cpu=cpu_kind(),  # another CPU kind makes another pool
         env=env_name,
         seed=seed,
         rollout_env_seed=seed + 7,
@@ -179,6 +181,9 @@ def generate(env_name: str, data_dir: Path, size: dict, seed: int = 0) -> dict:
         episode_returns=[float(x) for x in data["rewards"].sum(1)],
     )
     return data, provenance
+
+
+DATA = ROOT / "benchmarks" / "pools"  # full/<env>/pool.npz committed: cells of later sittings, on other CPUs, pair
 
 
 def pool_dir(env_name: str, data_root: Path, quick: bool) -> Path:
@@ -199,6 +204,15 @@ def make_pool(task: tuple) -> None:
 def load_data(env_name: str, data_root: Path, quick: bool) -> dict:
     z = np.load(pool_dir(env_name, data_root, quick) / "pool.npz")
     return dict(inputs=z["inputs"], rewards=z["rewards"], obs_dim=int(z["obs_dim"]), act_dim=int(z["act_dim"]))
+
+
+def fingerprint(data: dict) -> str:
+    """A pool's identity: SHA-256 (16 hex digits) of its arrays' bytes, not of pool.npz, whose zip entries carry the
+    time they were written. Two machines' pools differ (SAC's floating point differs between CPU models)."""
+    h = hashlib.sha256()
+    for key in sorted(data):
+        h.update(key.encode() + np.ascontiguousarray(data[key]).tobytes())
+    return h.hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------------------------- protocol
@@ -516,7 +530,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         "pairs, at most 10 reward epochs per session",
     )
     p.add_argument("--out", type=Path, default=Path("bench-out/feedback_efficiency"))
-    p.add_argument("--data", type=Path, default=ROOT / ".cache" / "feedback_efficiency")
+    p.add_argument("--data", type=Path, default=DATA, help="the pools (committed for the default envs; made once else)")
     p.add_argument("--env", nargs="+", default=None, help="envs (default walker_walk quadruped_walk)")
     p.add_argument(
         "--arms",
@@ -658,16 +672,37 @@ def read_cell(path: Path):
         return [{k: number(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def check_out_dir(opts) -> None:
-    """--out keeps the options its cells were run with (options.json): a rerun with others would mix them."""
-    keys = ("quick", "reward_batch", "segment", "test_pairs", "ensemble", "precision", "reward_update", "data")
-    keys += tuple(k for k in vars(opts) if k.startswith("teacher_"))
-    mine = {k: str(getattr(opts, k)) for k in keys}
-    mine["data"] = str(opts.data.resolve())
-    path = opts.out / "options.json"
-    if path.exists() and json.loads(path.read_text()) != mine:
-        raise SystemExit(f"{opts.out} holds cells run with other options ({path}); pass another --out or delete it")
-    path.write_text(json.dumps(mine, indent=2) + "\n")
+def options(opts) -> dict:
+    """The options a cell's numbers depend on, as options.json keeps them (besides the pools)."""
+    keys = ("quick", "reward_batch", "segment", "test_pairs", "ensemble", "precision", "reward_update")
+    return {k: str(getattr(opts, k)) for k in keys + tuple(k for k in vars(opts) if k.startswith("teacher_"))}
+
+
+def check_out_dir(opts) -> dict:
+    """--out keeps the options its cells were run with and each task's pool (options.json): a rerun with others
+    would mix them. Returns the pools of its cells, {env: fingerprint}; a --report only reads the cells. An
+    options.json written before pools had fingerprints names the --data it used: that folder's pool is its cells'."""
+    mine, path = options(opts), opts.out / "options.json"
+    saved = json.loads(path.read_text()) if path.exists() else dict(mine, pools={})
+    if "pools" not in saved and saved.pop("data", None) == str(opts.data.resolve()):
+        saved["pools"] = {}  # the same folder as the cells': its pool is theirs
+    pools = saved.pop("pools", None)
+    if not opts.report and (saved != mine or pools is None):
+        raise SystemExit(f"{opts.out} holds cells run with other options or pools ({path}); pass another --out")
+    return pools
+
+
+def check_pools(opts, pools: dict, data: dict) -> None:
+    """Refuses to add cells made on another pool than the cells of their task in --out; records the pools."""
+    for env, d in data.items():
+        pool = fingerprint(d)
+        if pools.setdefault(env, pool) != pool:
+            raise SystemExit(
+                f"{opts.out} holds {env} cells made on pool {pools[env]}, and {pool_dir(env, opts.data, opts.quick)} "
+                f"holds pool {pool}: pass the --data they were made from, or another --out"
+            )
+    record = dict(options(opts), pools=dict(sorted(pools.items())))
+    (opts.out / "options.json").write_text(json.dumps(record, indent=2) + "\n")
 
 
 def worker_start(parent: int) -> None:
@@ -702,7 +737,7 @@ def main(argv=None) -> int:
         what = "warning: --precision bf16: " if opts.precision == "bf16" else "--precision fp32 (the default here): "
         print(what + BF16_SLOW, file=sys.stderr)
     opts.out.mkdir(parents=True, exist_ok=True)
-    check_out_dir(opts)
+    pools = check_out_dir(opts)
     start = time.time()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"  # read by each spawned worker at start: one core each, NumPy's BLAS included
@@ -758,6 +793,8 @@ def main(argv=None) -> int:
             derive(source)
     todo = [cell for cell in todo if not done(cell) and not prefix_source(cell, opts)]
     data = {env: load_data(env, opts.data, opts.quick) for env in {cell[0] for cell in todo}}
+    if not opts.report:
+        check_pools(opts, pools, data)
     todo = [(*cell, data[cell[0]], opts) for cell in todo]
     with concurrent.futures.ProcessPoolExecutor(opts.jobs, spawn, worker_start, (os.getpid(),)) as pool:
         for (env, arm, budget, seed), rows, seconds in pool.map(run_cell, todo):

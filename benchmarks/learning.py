@@ -202,14 +202,20 @@ def archive(run: Planned, scores: dict) -> None:
 # ---------------------------------------------------------------------------------------------- held-out reward
 @lru_cache(maxsize=None)
 def heldout_set(env: str, data_root: Path, pairs: int) -> tuple:
-    """The fixed-pool benchmark's held-out segment pairs for env (its pool, made once and cached under data_root:
-    the same pairs its selectors are scored on) and the pool's (obs_dim, act_dim)."""
+    """The fixed-pool benchmark's held-out segment pairs for env (the same pairs its selectors are scored on, from
+    its pool under data_root, by default the benchmark's committed pools; made once if missing), the pool's
+    obs_dim + act_dim and its fingerprint."""
     import feedback_efficiency as fe
 
+    data_root = data_root or fe.DATA
     if not (fe.pool_dir(env, data_root, False) / "pool.npz").exists():
         fe.make_pool((env, data_root, False))
     data = fe.load_data(env, data_root, False)
-    return fe.test_pairs(data, resolved(env, "small").segment, pairs), data["obs_dim"] + data["act_dim"]
+    return (
+        fe.test_pairs(data, resolved(env, "small").segment, pairs),
+        data["obs_dim"] + data["act_dim"],
+        fe.fingerprint(data),
+    )
 
 
 def script_args(run_dir: Path, script: str) -> tuple:
@@ -269,7 +275,8 @@ def reward_scores(run: Planned, opts) -> dict:
         return json.loads(saved.read_text())
     if run.cell.variant == sweep.SAC or not (run.run_dir / "model_final.pt").exists():
         return {}
-    return {k: float(v) for k, v in heldout(run, *heldout_set(run.cell.env, opts.data, opts.test_pairs)).items()}
+    test, dim, pool = heldout_set(run.cell.env, opts.data, opts.test_pairs)
+    return dict({k: float(v) for k, v in heldout(run, test, dim).items()}, pool=pool)
 
 
 # ---------------------------------------------------------------------------------------------- report
@@ -282,6 +289,7 @@ class Scores(NamedTuple):
     accuracy: np.ndarray  # nan where the arm has no reward model
     spearman: np.ndarray
     pearson: np.ndarray
+    pools: list  # the fingerprint of the pool of each seed's held-out pairs ("unrecorded": kept before 2026-12-20)
 
 
 def run_end(run_dir: Path, end: int) -> int:
@@ -305,6 +313,7 @@ def scores(runs: list, end: int, metrics: dict) -> dict:
             np.array([h.get("accuracy", np.nan) for h in held]),
             np.array([h.get("spearman", np.nan) for h in held]),
             np.array([float(s["reward_pearson"]) if s else np.nan for s in sessions]),
+            [h.get("pool", "unrecorded") for h in held],
         )
     return out
 
@@ -391,6 +400,11 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
             f"Held-out accuracy against final return over all {len(learned)} PEBBLE runs: Spearman {rho:.2f} "
             f"(p = {p:.3f}).",
         ]
+    pools = [p for t in table.values() for p, a in zip(t.pools, t.accuracy) if not np.isnan(a)]
+    if pools:
+        counts = ", ".join(f"{p} ({pools.count(p)} run{'s' * (pools.count(p) != 1)})" for p in sorted(set(pools)))
+        differ = ": the pools differ, so held-out scores compare only within one" if len(set(pools)) > 1 else ""
+        lines += ["", f"Held-out pairs from the pool {counts}{differ}."]
     lines += ["", "Per seed (final return; held-out accuracy):", ""]
     seeds = sorted({s for t in table.values() for s in t.seeds})
     lines += ["| arm | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---" * (len(seeds) + 1) + "|"]
@@ -471,8 +485,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--data",
         type=Path,
-        default=ROOT / ".cache" / "feedback_efficiency",
-        help="the fixed-pool benchmark's pools (made here once if missing): the held-out pairs",
+        default=None,
+        help="the fixed-pool benchmark's pools, by default its --data (committed; made here once if missing): the "
+        "held-out pairs",
     )
     p.add_argument("--test-pairs", type=int, default=1000, help="held-out pairs (the fixed-pool benchmark's 1000)")
     p.add_argument(

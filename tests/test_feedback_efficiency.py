@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from common import cpu_kind
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -164,6 +165,31 @@ def test_a_report_covers_every_cell_in_out_not_only_the_invocations(tmp_path):
     assert "| quadruped_walk | 1000 | -0.100 [-0.200, +0.000] |" in text
 
 
+def test_out_keeps_each_tasks_pool_and_refuses_cells_of_another(tmp_path):
+    data = dict(inputs=np.arange(12, dtype=np.float32).reshape(2, 3, 2), rewards=np.ones((2, 3), np.float32))
+    np.savez_compressed(tmp_path / "pool.npz", **data, obs_dim=1, act_dim=1)
+    saved = dict(np.load(tmp_path / "pool.npz"))
+    assert fe.fingerprint(saved) == fe.fingerprint(dict(data, obs_dim=np.array(1), act_dim=np.array(1)))
+    assert fe.fingerprint(dict(saved, rewards=saved["rewards"] * 2)) != fe.fingerprint(saved)
+    opts = fe.parse_args(["--out", str(tmp_path / "out"), "--data", str(tmp_path / "data")])
+    opts.out.mkdir()
+    fe.check_pools(opts, fe.check_out_dir(opts), {"walker_walk": saved})  # a new --out records the pool
+    options = opts.out / "options.json"
+    assert json.loads(options.read_text())["pools"] == {"walker_walk": fe.fingerprint(saved)}
+    fe.check_pools(opts, fe.check_out_dir(opts), {"walker_walk": saved, "quadruped_walk": data})  # another task: added
+    assert sorted(json.loads(options.read_text())["pools"]) == ["quadruped_walk", "walker_walk"]
+    with pytest.raises(SystemExit, match="holds walker_walk cells made on pool"):
+        fe.check_pools(opts, fe.check_out_dir(opts), {"walker_walk": dict(saved, rewards=saved["rewards"] * 2)})
+    # written before pools had fingerprints: the --data it names holds its cells' pool; another folder is refused
+    options.write_text(json.dumps(dict(fe.options(opts), data=str(opts.data.resolve()))))
+    assert fe.check_out_dir(opts) == {}
+    options.write_text(json.dumps(dict(fe.options(opts), data="/elsewhere")))
+    with pytest.raises(SystemExit, match="other options or pools"):
+        fe.check_out_dir(opts)
+    opts.report = True  # a --report reads the cells, whatever they were made on
+    assert fe.check_out_dir(opts) is None
+
+
 def test_protocol_is_deterministic_and_paired_across_selectors(linear_pool):
     timing = {"select_time"}
 
@@ -242,7 +268,7 @@ def test_quick_mode_end_to_end(tmp_path):
     provenance = json.loads((tmp_path / "data" / "quick" / "walker_walk" / "provenance.json").read_text())
     assert "sac_true_reward.py" in " ".join(provenance["command"]) and provenance["pretrained_step"] == 1500
     assert sorted(set(provenance["sources"])) == ["actor_3000", "pretrained_actor_1500", "random"]
-    assert len(provenance["episode_returns"]) == 3 * 2
+    assert len(provenance["episode_returns"]) == 3 * 2 and provenance["cpu"] == cpu_kind()  # pools differ by CPU kind
     # a rerun into the same --out keeps the finished cells and writes the same tables; other options are refused
     again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0 and f"{len(csvs)} already in" in again.stderr and " 0 to run" in again.stderr

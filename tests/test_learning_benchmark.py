@@ -89,6 +89,7 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
         fake_run(r.run_dir, [0, 100, 100, 100, 100, final], None if r.name.startswith("sac") else 0.3, wall=1800.0)
         if not r.name.startswith("sac"):
             accuracy[r.run_dir] = dict(accuracy=0.7 + final / 10000, spearman=0.5)
+            accuracy[r.run_dir].update({"pool": "a1b2"} if r.cell.seed < 3 else {})  # seeds 3, 4 kept with none
     table = learning.scores(runs, 60000, accuracy)
     u, m = table["uniform"], table["minmax_kmeans"]
     assert u.final.tolist() == [200, 300, 250, 100] and u.seeds == [1, 2, 3, 4]
@@ -111,6 +112,8 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     claim_c = next(line for line in text.splitlines() if line.startswith("| (c)"))  # the proposal: -50, +20, -50, -10
     assert "| -22 [" in claim_c and "1/4 seeds higher" in claim_c
     assert "Spearman 1.00" in text  # held-out accuracy here rises with the final return, run by run
+    n = len(accuracy) // 2
+    assert f"from the pool a1b2 ({n} runs), unrecorded ({n} runs): the pools differ, so held-out scores" in text
     assert "| uniform | 2 | 30.0 | 33 |" in text and "10.0 core-hours" in text and "20 finished runs" in text
 
 
@@ -201,12 +204,13 @@ def test_a_finished_run_is_kept_in_the_archive_and_reported_from_it_alone(tmp_pa
     fake_run(sac.run_dir, [0, 100, 200, 300, 400, 500])
     inputs = np.random.default_rng(0).normal(size=(12, 60, 30)).astype(np.float32)
     data = dict(inputs=inputs, rewards=inputs[..., 0], obs_dim=24, act_dim=6)
-    monkeypatch.setattr(learning, "heldout_set", lambda *_: (fe.test_pairs(data, 10, 300), 30))
+    monkeypatch.setattr(learning, "heldout_set", lambda *_: (fe.test_pairs(data, 10, 300), 30, "f1e2d3c4b5a69788"))
     assert learning.main([*argv, "--report"]) == 0
     text = (tmp_path / "out" / "walker_walk" / "summary.md").read_text()
     expected = learning.heldout(uniform, fe.test_pairs(data, 10, 300), 30)
     kept = json.loads((uniform.kept / learning.HELDOUT).read_text())
-    assert kept == {k: float(v) for k, v in expected.items()}
+    assert kept == dict({k: float(v) for k, v in expected.items()}, pool="f1e2d3c4b5a69788")  # and its pool
+    assert "Held-out pairs from the pool f1e2d3c4b5a69788 (1 run)." in text
     assert f"{kept['accuracy']:.3f} [" in text and json.loads((sac.kept / learning.HELDOUT).read_text()) == {}
     assert f"| {common.cpu_kind()} |" in text and "| Fake CPU (AVX2) |" in text  # each run's CPU kind
     assert sorted(p.name for p in uniform.kept.iterdir()) == sorted([*learning.KEPT, learning.HELDOUT])
