@@ -157,9 +157,11 @@ def test_a_report_covers_every_cell_in_out_not_only_the_invocations(tmp_path):
         for arm, seed, acc in zip(("uniform", "uniform", "uniform_king", "uniform_king"), (0, 1, 0, 1), accs):
             row = dict(zip(header.split(","), (1, 1000, acc, 0.5, 0.5, 0.6, 40.0, 9.0)), select_time=0.0)
             fe.write_cell(fe.cell_path(out, env, arm, 1000, seed), [row])
+            fe.write_cell(fe.cell_path(out, env, arm, 500, seed), [dict(row, labels_used=500)])  # another budget
     argv = ["--env", "quadruped_walk", "--arms", "uniform", "--budgets", "1000", "--seeds", "2", "--report"]
     assert fe.main([*argv, "--out", str(out), "--data", str(tmp_path / "data")]) == 0
     text = (out / "results.md").read_text()
+    assert text.index("| uniform | 1000 | 2 |") < text.index("| uniform | 500 | 2 |")  # the invocation's first
     assert "### walker_walk" in text and "| uniform_king | 1000 | 2 |" in text.split("### walker_walk")[1]
     assert "| walker_walk | 1000 | -0.150 [-0.200, -0.100] |" in text  # king - uniform: 0.7 - 0.9, 0.7 - 0.8
     assert "| quadruped_walk | 1000 | -0.100 [-0.200, +0.000] |" in text
