@@ -493,17 +493,21 @@ def report(results: dict, out: Path, arms, budgets) -> str:
                 final = acc[:, -1]
                 lo, hi = interval(final)
                 col = {key: np.mean([rows[-1][key] for rows in seeds]) for key in ("spearman", "pearson", "logloss")}
-                # the arm's own sessions (after the common uniform first one)
+                # the arm's own sessions (after the common uniform first one); none in a cell of one session
                 later = {
-                    key: np.mean([[r[key] for r in rows[1:]] for rows in seeds])
+                    key: [r[key] for rows in seeds for r in rows[1:]]
                     for key in ("diversity", "return_gap", "select_time")
+                }
+                later = {
+                    key: (f"{np.mean(v):.2f} s" if key == "select_time" else f"{np.mean(v):.1f}") if v else "-"
+                    for key, v in later.items()
                 }
                 vs = "-" if arm == "uniform" else paired(results, (env, arm, budget), (env, "uniform", budget))
                 lines.append(
                     f"| {arm} | {budget} | {len(seeds)} | {x[reached[0]] if len(reached) else '-'} | "
                     f"{final.mean():.3f} [{lo:.3f}, {hi:.3f}] | {vs} | {col['spearman']:.3f} | "
-                    f"{col['pearson']:.3f} | {col['logloss']:.3f} | {later['diversity']:.1f} | "
-                    f"{later['return_gap']:.1f} | {later['select_time']:.2f} s |"
+                    f"{col['pearson']:.3f} | {col['logloss']:.3f} | {later['diversity']} | "
+                    f"{later['return_gap']} | {later['select_time']} |"
                 )
             ax.set_title(f"{env}, budget {budget}")
             ax.set_xlabel("labels used")

@@ -165,6 +165,7 @@ def test_a_report_covers_every_cell_in_out_not_only_the_invocations(tmp_path):
     assert "### walker_walk" in text and "| uniform_king | 1000 | 2 |" in text.split("### walker_walk")[1]
     assert "| walker_walk | 1000 | -0.150 [-0.200, -0.100] |" in text  # king - uniform: 0.7 - 0.9, 0.7 - 0.8
     assert "| quadruped_walk | 1000 | -0.100 [-0.200, +0.000] |" in text
+    assert text.count("| 0.600 | - | - | - |") == 8  # cells of one session: no later sessions to average (not nan)
 
 
 def test_out_keeps_each_tasks_pool_and_refuses_cells_of_another(tmp_path):
