@@ -54,6 +54,7 @@ import concurrent.futures
 import csv
 import dataclasses
 import importlib
+import fcntl
 import json
 import multiprocessing
 import os
@@ -697,16 +698,26 @@ def check_out_dir(opts) -> dict:
 
 
 def check_pools(opts, pools: dict, data: dict) -> None:
-    """Refuses to add cells made on another pool than the cells of their task in --out; records the pools."""
-    for env, d in data.items():
-        pool = fingerprint(d)
-        if pools.setdefault(env, pool) != pool:
-            raise SystemExit(
-                f"{opts.out} holds {env} cells made on pool {pools[env]}, and {pool_dir(env, opts.data, opts.quick)} "
-                f"holds pool {pool}: pass the --data they were made from, or another --out"
-            )
-    record = dict(options(opts), pools=dict(sorted(pools.items())))
-    (opts.out / "options.json").write_text(json.dumps(record, indent=2) + "\n")
+    """Refuses to add cells made on another pool than the cells of their task in --out; records the pools. Two grids
+    into one --out (one task each, one a core) read options.json before either records its pool, so the record is
+    made under a lock on the folder from what options.json holds then: neither loses the other's pool."""
+    path, lock = opts.out / "options.json", os.open(opts.out, os.O_RDONLY)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            pools = {**json.loads(path.read_text()).get("pools", {}), **pools}
+        for env, d in data.items():
+            pool = fingerprint(d)
+            if pools.setdefault(env, pool) != pool:
+                raise SystemExit(
+                    f"{opts.out} holds {env} cells made on pool {pools[env]}, and "
+                    f"{pool_dir(env, opts.data, opts.quick)} holds pool {pool}: pass the --data they were made from, "
+                    "or another --out"
+                )
+        record = dict(options(opts), pools=dict(sorted(pools.items())))
+        atomic_write(path, lambda f: f.write((json.dumps(record, indent=2) + "\n").encode()))
+    finally:
+        os.close(lock)  # and with it the lock
 
 
 def worker_start(parent: int) -> None:

@@ -1,6 +1,7 @@
 """benchmarks/feedback_efficiency.py: a paired, deterministic protocol over the scripts' own selectors."""
 
 import importlib
+import ctypes
 import json
 import os
 import signal
@@ -181,6 +182,15 @@ def test_out_keeps_each_tasks_pool_and_refuses_cells_of_another(tmp_path):
     assert json.loads(options.read_text())["pools"] == {"walker_walk": fe.fingerprint(saved)}
     fe.check_pools(opts, fe.check_out_dir(opts), {"walker_walk": saved, "quadruped_walk": data})  # another task: added
     assert sorted(json.loads(options.read_text())["pools"]) == ["quadruped_walk", "walker_walk"]
+    cheetah, hopper = fe.check_out_dir(opts), fe.check_out_dir(opts)  # two grids read options.json, then record
+    fe.check_pools(opts, cheetah, {"cheetah_run": data})
+    fe.check_pools(opts, hopper, {"hopper_hop": data})  # keeps the pool the other grid recorded since
+    assert sorted(json.loads(options.read_text())["pools"]) == [
+        "cheetah_run",
+        "hopper_hop",
+        "quadruped_walk",
+        "walker_walk",
+    ]
     with pytest.raises(SystemExit, match="holds walker_walk cells made on pool"):
         fe.check_pools(opts, fe.check_out_dir(opts), {"walker_walk": dict(saved, rewards=saved["rewards"] * 2)})
     # written before pools had fingerprints: the --data it names holds its cells' pool; another folder is refused
@@ -283,10 +293,15 @@ def test_quick_mode_end_to_end(tmp_path):
     assert "| uniform | 60 | 1 |" in (out / "results.md").read_text()
     other = subprocess.run([*command, "--reward-batch", "10"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert other.returncode != 0 and "holds cells run with other options" in other.stderr
-    # a grid killed by SIGTERM to its parent alone takes its workers with it: no orphan keeps the cores busy (the
-    # cells are made long, up to 500 epochs a session, so that an orphan would outlive the 10 s waited here)
-    killed = [*quick, "--out", str(tmp_path / "killed"), "--reward-update", "500"]
-    grid = subprocess.Popen(killed, cwd=ROOT, stderr=subprocess.DEVNULL)
+    # a grid killed by SIGTERM to its parent alone takes its workers with it: no orphan keeps the cores busy. A worker
+    # killed in its cell dies by its PDEATHSIG, one killed while it still imports the script exits at worker_start
+    # after the import (up to ~15 s on loaded cores; test_worker_start_... pins each way), so the orphans get 60 s;
+    # the cells outlive that by far (1000 answers, a teacher whose 30% mistakes keep each session's training from
+    # its 97% stop, so all 500 epochs run: minutes a cell), or an orphan that went on with its cell would pass
+    killed = [*quick, "--out", str(tmp_path / "killed"), "--arms", "uniform", "--budgets", "1000"]
+    grid = subprocess.Popen(
+        [*killed, "--reward-update", "500", "--teacher-eps-mistake", "0.3"], cwd=ROOT, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 60
     while len(workers := children(grid.pid)) < 2 and time.time() < deadline:
         time.sleep(0.2)
@@ -294,12 +309,37 @@ def test_quick_mode_end_to_end(tmp_path):
     workers = children(grid.pid)
     grid.send_signal(signal.SIGTERM)
     grid.wait(timeout=30)
-    deadline = time.time() + 10
+    deadline = time.time() + 60
     while (alive := [w for w in workers if running(w)]) and time.time() < deadline:
         time.sleep(0.2)
     for w in alive:
         os.kill(w, signal.SIGKILL)
     assert len(workers) >= 2 and not alive, f"workers {workers}, orphaned {alive}"
+
+
+def test_worker_start_ties_a_worker_to_its_grid():
+    """A worker asks Linux for SIGTERM when its parent dies (a grid killed in the middle of its cells leaves no orphan),
+    and one whose parent died before that, while it imported the script, exits at once."""
+    if fe.glibc() is None:
+        pytest.skip("PR_SET_PDEATHSIG is Linux's")
+
+    def in_child(parent: int) -> tuple:  # worker_start in a forked child: (its exit status, its PDEATHSIG)
+        read, write = os.pipe()
+        if (pid := os.fork()) == 0:
+            try:
+                fe.worker_start(parent)
+                sig = ctypes.c_int(0)
+                fe.glibc().prctl(2, ctypes.byref(sig))  # 2: PR_GET_PDEATHSIG
+                os.write(write, str(sig.value).encode())
+            finally:
+                os._exit(0)
+        os.close(write)
+        with os.fdopen(read) as pipe:
+            sent = pipe.read()
+        return os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), sent
+
+    assert in_child(os.getpid()) == (0, str(int(signal.SIGTERM)))
+    assert in_child(os.getpid() + 1_000_000) == (1, "")  # not its parent: the grid is gone
 
 
 def running(pid: int) -> bool:
