@@ -327,17 +327,22 @@ def ci(values: np.ndarray, stat=np.mean, digits: int = 0) -> str:
 
 
 def paired(a: Scores, b: Scores, field: str, digits: int) -> str:
-    """Mean of a - b over the seeds both have, its 95% CI, and a's wins."""
+    """Mean of a - b over the seeds both have, its 95% CI, and a's wins. A held-out score pairs only where the seed's
+    two runs were scored on one pool (the unrecorded pools, of the runs kept before 2026-12-20, count as one)."""
     common = sorted(set(a.seeds) & set(b.seeds))
+    apart = [s for s in common if field == "accuracy" and a.pools[a.seeds.index(s)] != b.pools[b.seeds.index(s)]]
+    common = [s for s in common if s not in apart]
+    apart = f"{len(apart)} seed{'s' * (len(apart) != 1)} on two pools left out" if apart else ""
     if not common:
-        return "n/a"
+        return f"n/a ({apart})" if apart else "n/a"
     x = np.array([getattr(a, field)[a.seeds.index(s)] for s in common])
     y = np.array([getattr(b, field)[b.seeds.index(s)] for s in common])
     d = x - y
     if np.isnan(d).any():
         return "n/a"
     lo, hi = interval(d)
-    return f"{d.mean():+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}], {int((d > 0).sum())}/{len(d)} seeds higher"
+    wins = f"{int((d > 0).sum())}/{len(d)} seeds higher" + (f"; {apart}" if apart else "")
+    return f"{d.mean():+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}], {wins}"
 
 
 CLAIMS = {
@@ -403,7 +408,12 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
     pools = [p for t in table.values() for p, a in zip(t.pools, t.accuracy) if not np.isnan(a)]
     if pools:
         counts = ", ".join(f"{p} ({pools.count(p)} run{'s' * (pools.count(p) != 1)})" for p in sorted(set(pools)))
-        differ = ": the pools differ, so held-out scores compare only within one" if len(set(pools)) > 1 else ""
+        differ = (
+            ": the pools differ, so held-out scores compare only within one (the claims pair a seed's two runs only"
+            " where they share a pool)"
+            if len(set(pools)) > 1
+            else ""
+        )
         lines += ["", f"Held-out pairs from the pool {counts}{differ}."]
     lines += ["", "Per seed (final return; held-out accuracy):", ""]
     seeds = sorted({s for t in table.values() for s in t.seeds})

@@ -117,6 +117,23 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     assert "| uniform | 2 | 30.0 | 33 |" in text and "10.0 core-hours" in text and "20 finished runs" in text
 
 
+def test_the_claims_pair_a_seeds_held_out_scores_only_on_one_pool():
+    def arm(final: list, accuracy: list, pools: list) -> learning.Scores:
+        n = len(final)
+        ones = np.full(n, 0.5)
+        return learning.Scores(
+            list(range(1, n + 1)), np.array(final), np.array(final), np.array(accuracy), ones, ones, pools
+        )
+
+    uniform = arm([100.0, 100.0, 100.0], [0.70, 0.80, 0.75], ["unrecorded"] * 3)
+    minmax = arm([110.0, 90.0, 120.0], [0.72, 0.85, 0.60], ["unrecorded", "unrecorded", "f00d"])  # seed 3: a new pool
+    held_out = learning.paired(minmax, uniform, "accuracy", 3)
+    assert held_out.startswith("+0.035 [") and held_out.endswith("2/2 seeds higher; 1 seed on two pools left out")
+    assert learning.paired(minmax, uniform, "final", 0).endswith("2/3 seeds higher")  # a return pairs on every seed
+    apart = learning.paired(arm([1.0], [0.6], ["f00d"]), arm([2.0], [0.7], ["unrecorded"]), "accuracy", 3)
+    assert apart == "n/a (1 seed on two pools left out)"
+
+
 def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, capsys):
     argv = [
         "--output-dir",
