@@ -329,10 +329,10 @@ def ci(values: np.ndarray, stat=np.mean, digits: int = 0) -> str:
 def paired(a: Scores, b: Scores, field: str, digits: int) -> str:
     """Mean of a - b over the seeds both have, its 95% CI, and a's wins. A held-out score pairs only where the seed's
     two runs were scored on one pool (the unrecorded pools, of the runs kept before 2026-12-20, count as one)."""
-    common = sorted(set(a.seeds) & set(b.seeds))
-    apart = [s for s in common if field == "accuracy" and a.pools[a.seeds.index(s)] != b.pools[b.seeds.index(s)]]
-    common = [s for s in common if s not in apart]
-    apart = f"{len(apart)} seed{'s' * (len(apart) != 1)} on two pools left out" if apart else ""
+    both = sorted(set(a.seeds) & set(b.seeds))
+    common = [s for s in both if field != "accuracy" or a.pools[a.seeds.index(s)] == b.pools[b.seeds.index(s)]]
+    left = len(both) - len(common)
+    apart = f"{left} seed{'s' * (left != 1)} on two pools left out" if left else ""
     if not common:
         return f"n/a ({apart})" if apart else "n/a"
     x = np.array([getattr(a, field)[a.seeds.index(s)] for s in common])
