@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import sweep  # noqa: E402
 from common.env import random_policy_returns  # noqa: E402
 from common.rundir import DONE  # noqa: E402
-from compare import colour  # noqa: E402
+from compare import colour, save  # noqa: E402
 from rliable_stats import interval, iqm, performance_profiles, plot_profiles, probability_of_improvement  # noqa: E402
 
 ONE_THREAD = dict(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -475,8 +475,7 @@ def profiles_figure(env: str, table: dict, colours: dict, path: Path) -> None:
     plot_profiles(ax, profiles, cis, taus, colours, "final return (tau)")
     ax.set_title(f"{env}: performance profiles of the final return")
     fig.tight_layout()
-    for suffix in (".png", ".pdf"):
-        fig.savefig(path.with_suffix(suffix), dpi=130)
+    save(fig, path, ("png", "pdf"), dpi=130)
     plt.close(fig)
 
 

@@ -291,10 +291,11 @@ def label(variant: str, budget: int, n: int) -> str:
     )
 
 
-def save(fig, path: Path, formats) -> list:
+def save(fig, path: Path, formats, dpi: int = 150) -> list:
+    """Writes fig in each format; a PDF without its creation date, so that the same runs give the same bytes."""
     written = []
     for ext in formats:
-        fig.savefig(path.with_suffix(f".{ext}"), dpi=150)
+        fig.savefig(path.with_suffix(f".{ext}"), dpi=dpi, metadata={"CreationDate": None} if ext == "pdf" else None)
         written.append(path.with_suffix(f".{ext}"))
     return written
 

@@ -148,6 +148,20 @@ def test_figures_are_written_readable_and_not_blank(tmp_path, capsys):
     assert len(list(csv.DictReader(open(out / "results.csv")))) == 2
 
 
+def test_the_same_runs_give_the_same_figure_bytes(tmp_path, monkeypatch):
+    """A rebuilt report leaves committed figures unchanged: the PDF carries no creation date (the two builds
+    happen at different clock times, as matplotlib's SOURCE_DATE_EPOCH tells it)."""
+    for seed in (1, 2):
+        make_run(tmp_path / "runs", "walker_walk", "pebble_uniform", 100, seed, [0, 10000], [0, 300 + seed])
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for when, out in enumerate(outs):
+        monkeypatch.setenv("SOURCE_DATE_EPOCH", str(1_700_000_000 + 86400 * when))
+        assert compare.main([str(tmp_path / "runs"), "--out", str(out), "--last-k", "1"]) == 0
+    for ext in ("png", "pdf"):
+        first, second = ((out / f"walker_walk_curves.{ext}").read_bytes() for out in outs)
+        assert first == second, ext
+
+
 def test_a_real_small_run_renders_end_to_end(small_runs, tmp_path):
     out = tmp_path / "fig"
     assert compare.main([str(small_runs[0]), "--out", str(out), "--x", "feedback"]) == 0
