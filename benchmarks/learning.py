@@ -390,10 +390,17 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         "",
     ]
     lines += ["| claim | final return | AUC | held-out accuracy |", "|---|---|---|---|"]
-    for claim, (a, b) in CLAIMS.items():
-        if a in table and b in table:
-            cells = [paired(table[a], table[b], f, d) for f, d in (("final", 0), ("auc", 0), ("accuracy", 3))]
-            lines.append(f"| {claim} | " + " | ".join(cells) + " |")
+
+    def row(first: str, a: Scores, b: Scores) -> str:
+        cells = [paired(a, b, f, d) for f, d in (("final", 0), ("auc", 0), ("accuracy", 3))]
+        return f"| {first} | " + " | ".join(cells) + " |"
+
+    lines += [row(claim, table[a], table[b]) for claim, (a, b) in CLAIMS.items() if a in table and b in table]
+    others = [name for name in table if name != "uniform" and name not in {a for a, _ in CLAIMS.values()}]
+    if base is not None and others:  # the rivals, disagreement and SAC on the true reward, on the claims' terms
+        lines += ["", "The other arms against uniform, paired by seed (arm minus uniform, as above):", ""]
+        lines += ["| arm | final return | AUC | held-out accuracy |", "|---|---|---|---|"]
+        lines += [row(name, table[name], base) for name in others]
     learned = [(t.accuracy[i], t.final[i]) for t in table.values() for i in range(len(t.seeds))]
     learned = np.array([p for p in learned if not np.isnan(p[0])])
     if len(learned) > 2:

@@ -111,6 +111,10 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     assert "1/4 seeds higher" in claim_b and f"{np.mean(d) / 10000:+.3f} [" in claim_a
     claim_c = next(line for line in text.splitlines() if line.startswith("| (c)"))  # the proposal: -50, +20, -50, -10
     assert "| -22 [" in claim_c and "1/4 seeds higher" in claim_c
+    rivals = text.split("The other arms against uniform")[1].split("\n\n")[1].splitlines()  # the arms of no claim
+    assert [line.split(" | ")[0] for line in rivals] == ["| arm", "|---|---|---|---|", "| sac_true_reward"]
+    assert "| +600 [" in rivals[2] and "4/4 seeds higher" in rivals[2] and rivals[2].endswith("| n/a |")  # +600, +600,
+    # +450, +750; no reward model, so no held-out accuracy
     assert "Spearman 1.00" in text  # held-out accuracy here rises with the final return, run by run
     n = len(accuracy) // 2
     assert f"from the pool a1b2 ({n} runs), unrecorded ({n} runs): the pools differ, so held-out scores" in text
