@@ -345,6 +345,17 @@ def paired(a: Scores, b: Scores, field: str, digits: int) -> str:
     return f"{d.mean():+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}], {wins}"
 
 
+def scored_pools(table: dict) -> list:
+    """The pool of each run with a reward model (one entry a run)."""
+    return [p for t in table.values() for p, a in zip(t.pools, t.accuracy) if not np.isnan(a)]
+
+
+def main_pool(held: list):
+    """The pool the statistics table and the correlation keep (held-out scores compare only on one): the recorded
+    pool most runs were scored on, the unrecorded ones only where none was recorded; None where no run was scored."""
+    return max(sorted(set(held)), key=lambda p: (p != "unrecorded", held.count(p))) if held else None
+
+
 CLAIMS = {
     "(a) minmax k-means beats uniform at the same labels": ("minmax_kmeans", "uniform"),
     "(b) minmax k-means with half the labels matches uniform": ("minmax_kmeans_half", "uniform"),
@@ -364,7 +375,8 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         "IQM and mean: over seeds, with 95% stratified-bootstrap CIs (rliable, 2000 replications, seeded). "
         f"Final: the evaluation at {at}; AUC: the area under the evaluation curve as a mean return; "
         "P(> uniform): rliable's probability of improvement over uniform. Held-out: the final reward model's "
-        "preference accuracy on the fixed-pool benchmark's held-out pairs; Pearson: r_hat against the true reward "
+        "preference accuracy on the fixed-pool benchmark's held-out pairs, of one pool (k of n seeds: the arm's "
+        "other runs were scored on another); Pearson: r_hat against the true reward "
         "over the query pool at the last session (sessions.csv).",
         "",
         "| arm | seeds | final: IQM | final: mean | AUC: IQM | P(> uniform), final | P(> uniform), AUC "
@@ -372,6 +384,16 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         "|---" * 10 + "|",
     ]
     base = table.get("uniform")
+    held = scored_pools(table)
+    main = main_pool(held)
+
+    def on_main(t: Scores, field: str) -> np.ndarray:
+        return np.array([v if p == main else np.nan for v, p in zip(getattr(t, field), t.pools)])
+
+    def held_out(t: Scores, field: str, digits: int) -> str:
+        kept, scored = (~np.isnan(on_main(t, field))).sum(), (~np.isnan(getattr(t, field))).sum()
+        return ci(on_main(t, field), digits=digits) + (f" ({kept} of {scored} seeds)" if kept < scored else "")
+
     for name, t in table.items():
         poi = [
             "{:.2f} [{:.2f}, {:.2f}]".format(*probability_of_improvement(getattr(t, f), getattr(base, f)))
@@ -381,7 +403,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         ]
         lines.append(
             f"| {name} | {len(t.seeds)} | {ci(t.final, iqm)} | {ci(t.final)} | {ci(t.auc, iqm)} | {poi[0]} | {poi[1]} "
-            f"| {ci(t.accuracy, digits=3)} | {ci(t.spearman, digits=2)} | {ci(t.pearson, digits=2)} |"
+            f"| {held_out(t, 'accuracy', 3)} | {held_out(t, 'spearman', 2)} | {ci(t.pearson, digits=2)} |"
         )
     lines += [
         "",
@@ -401,7 +423,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         lines += ["", "The other arms against uniform, paired by seed (arm minus uniform, as above):", ""]
         lines += ["| arm | final return | AUC | held-out accuracy |", "|---|---|---|---|"]
         lines += [row(name, table[name], base) for name in others]
-    learned = [(t.accuracy[i], t.final[i]) for t in table.values() for i in range(len(t.seeds))]
+    learned = [(a, f) for t in table.values() for a, f in zip(on_main(t, "accuracy"), t.final)]
     learned = np.array([p for p in learned if not np.isnan(p[0])])
     if len(learned) > 2:
         import scipy.stats
@@ -409,16 +431,15 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         rho, p = scipy.stats.spearmanr(learned[:, 0], learned[:, 1])
         lines += [
             "",
-            f"Held-out accuracy against final return over all {len(learned)} PEBBLE runs: Spearman {rho:.2f} "
-            f"(p = {p:.3f}).",
+            f"Held-out accuracy against final return over the {len(learned)} PEBBLE runs scored on the pool {main}: "
+            f"Spearman {rho:.2f} (p = {p:.3f}).",
         ]
-    pools = [p for t in table.values() for p, a in zip(t.pools, t.accuracy) if not np.isnan(a)]
-    if pools:
-        counts = ", ".join(f"{p} ({pools.count(p)} run{'s' * (pools.count(p) != 1)})" for p in sorted(set(pools)))
+    if held:
+        counts = ", ".join(f"{p} ({held.count(p)} run{'s' * (held.count(p) != 1)})" for p in sorted(set(held)))
         differ = (
-            ": the pools differ, so held-out scores compare only within one (the claims pair a seed's two runs only"
-            " where they share a pool)"
-            if len(set(pools)) > 1
+            f": the pools differ, so held-out scores compare only within one (the first table and the correlation"
+            f" keep the runs on {main}; the claims pair a seed's two runs only where they share a pool)"
+            if len(set(held)) > 1
             else ""
         )
         lines += ["", f"Held-out pairs from the pool {counts}{differ}."]

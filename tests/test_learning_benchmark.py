@@ -117,6 +117,9 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     # +450, +750; no reward model, so no held-out accuracy
     assert "Spearman 1.00" in text  # held-out accuracy here rises with the final return, run by run
     n = len(accuracy) // 2
+    # held-out scores compare only on one pool: the statistics table and the correlation keep the recorded one's runs
+    assert rows["uniform"][7].startswith("0.725 [") and rows["uniform"][7].endswith("(2 of 4 seeds)")  # 0.72, 0.73
+    assert rows["sac_true_reward"][7] == "n/a" and f"over the {n} PEBBLE runs scored on the pool a1b2:" in text
     assert f"from the pool a1b2 ({n} runs), unrecorded ({n} runs): the pools differ, so held-out scores" in text
     assert "| uniform | 2 | 30.0 | 33 |" in text and "10.0 core-hours" in text and "20 finished runs" in text
 
@@ -136,6 +139,8 @@ def test_the_claims_pair_a_seeds_held_out_scores_only_on_one_pool():
     assert learning.paired(minmax, uniform, "final", 0).endswith("2/3 seeds higher")  # a return pairs on every seed
     apart = learning.paired(arm([1.0], [0.6], ["f00d"]), arm([2.0], [0.7], ["unrecorded"]), "accuracy", 3)
     assert apart == "n/a (1 seed on two pools left out)"
+    assert learning.main_pool(["unrecorded"] * 3 + ["f00d"] * 2 + ["beef"]) == "f00d"  # recorded, then most runs
+    assert learning.main_pool(["unrecorded"] * 2) == "unrecorded" and learning.main_pool([]) is None
 
 
 def test_a_finished_run_is_skipped_and_report_lists_the_missing_ones(tmp_path, capsys):
