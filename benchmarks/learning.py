@@ -391,8 +391,9 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
         return np.array([v if p == main else np.nan for v, p in zip(getattr(t, field), t.pools)])
 
     def held_out(t: Scores, field: str, digits: int) -> str:
-        kept, scored = (~np.isnan(on_main(t, field))).sum(), (~np.isnan(getattr(t, field))).sum()
-        return ci(on_main(t, field), digits=digits) + (f" ({kept} of {scored} seeds)" if kept < scored else "")
+        values = on_main(t, field)
+        kept, scored = int((~np.isnan(values)).sum()), int((~np.isnan(getattr(t, field))).sum())
+        return ci(values, digits=digits) + (f" ({kept} of {scored} seed{'s' * (scored != 1)})" if kept < scored else "")
 
     for name, t in table.items():
         poi = [
