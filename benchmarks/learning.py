@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import sweep  # noqa: E402
 from common.env import random_policy_returns  # noqa: E402
 from common.rundir import DONE  # noqa: E402
-from compare import colour, save  # noqa: E402
+from compare import colour, counted, save  # noqa: E402
 from rliable_stats import interval, iqm, performance_profiles, plot_profiles, probability_of_improvement  # noqa: E402
 
 ONE_THREAD = dict(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -332,7 +332,7 @@ def paired(a: Scores, b: Scores, field: str, digits: int) -> str:
     both = sorted(set(a.seeds) & set(b.seeds))
     common = [s for s in both if field != "accuracy" or a.pools[a.seeds.index(s)] == b.pools[b.seeds.index(s)]]
     left = len(both) - len(common)
-    apart = f"{left} seed{'s' * (left != 1)} on two pools left out" if left else ""
+    apart = f"{counted(left, 'seed')} on two pools left out" if left else ""
     if not common:
         return f"n/a ({apart})" if apart else "n/a"
     x = np.array([getattr(a, field)[a.seeds.index(s)] for s in common])
@@ -393,7 +393,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
     def held_out(t: Scores, field: str, digits: int) -> str:
         values = on_main(t, field)
         kept, scored = int((~np.isnan(values)).sum()), int((~np.isnan(getattr(t, field))).sum())
-        return ci(values, digits=digits) + (f" ({kept} of {scored} seed{'s' * (scored != 1)})" if kept < scored else "")
+        return ci(values, digits=digits) + (f" ({kept} of {counted(scored, 'seed')})" if kept < scored else "")
 
     for name, t in table.items():
         poi = [
@@ -436,7 +436,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
             f"Spearman {rho:.2f} (p = {p:.3f}).",
         ]
     if held:
-        counts = ", ".join(f"{p} ({held.count(p)} run{'s' * (held.count(p) != 1)})" for p in sorted(set(held)))
+        counts = ", ".join(f"{p} ({counted(held.count(p), 'run')})" for p in sorted(set(held)))
         differ = (
             f": the pools differ, so held-out scores compare only within one (the first table and the correlation"
             f" keep the runs on {main}; the claims pair a seed's two runs only where they share a pool)"

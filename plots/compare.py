@@ -285,10 +285,13 @@ def write_tables(rows: list, out: Path, last_k: int, threshold, baseline: str) -
     (out / "results.md").write_text("\n".join(lines) + "\n")
 
 
+def counted(n: int, noun: str) -> str:
+    """'1 seed', '3 seeds': n and the noun, plural unless n is one."""
+    return f"{n} {noun}{'s' * (int(n) != 1)}"
+
+
 def label(variant: str, budget: int, n: int) -> str:
-    return (
-        f"{variant} ({budget} labels, {n} seed{'s' * (n != 1)})" if budget else f"{variant} ({n} seed{'s' * (n != 1)})"
-    )
+    return f"{variant} ({budget} labels, {counted(n, 'seed')})" if budget else f"{variant} ({counted(n, 'seed')})"
 
 
 def save(fig, path: Path, formats, dpi: int = 150) -> list:

@@ -67,6 +67,12 @@ def test_a_line_stops_where_too_few_seeds_remain(tmp_path):
     assert c2.x.tolist() == [0, 10, 20, 30] and c2.n.tolist() == [3, 3, 2, 2] and c2.mean.tolist() == [3, 4, 4, 5]
 
 
+def test_legend_labels_count_seeds_in_the_singular_and_the_plural():
+    assert compare.label("pebble_uniform", 100, 1) == "pebble_uniform (100 labels, 1 seed)"
+    assert compare.label("sac_true_reward", 0, 3) == "sac_true_reward (3 seeds)"
+    assert [compare.counted(n, "run") for n in (0, 1, 2, np.int64(1))] == ["0 runs", "1 run", "2 runs", "1 run"]
+
+
 def test_mismatched_step_grids_are_interpolated_not_extrapolated(tmp_path):
     make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 1, [0, 10, 20], [0, 10, 20])
     make_run(tmp_path, "walker_walk", "pebble_uniform", 100, 2, [0, 5, 15, 20, 25], [0, 0, 10, 30, 40])
