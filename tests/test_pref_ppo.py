@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, argv, read_csv
+from conftest import ROOT, argv, read_csv, run_script
 from test_resume import assert_same_run, interrupt
 
 sys.path.insert(0, str(ROOT))
@@ -249,13 +249,7 @@ def test_a_person_labels_pref_ppo_over_the_page(tmp_path):
 
 
 def test_the_sweep_runs_pref_ppo_with_its_budget():
-    proc = subprocess.run(
-        [sys.executable, "scripts/sweep.py", "list", "--variants", "pref_ppo", "--budgets", "180", "--seeds", "2"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = run_script("scripts/sweep.py", "list", "--variants", "pref_ppo", "--budgets", "180", "--seeds", "2")
     log, cmd = proc.stdout.strip().split("\t")
     assert (
         cmd.split()[:2] == ["python", "pref_ppo.py"] and "--max-feedback 180" in cmd and "pref_ppo_feedback180" in log

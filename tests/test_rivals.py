@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT
+from conftest import ROOT, run_script
 
 # scripts/mutants.py points this at a folder of mutated copies of the three scripts
 sys.path.insert(0, os.environ.get("CLEANPEBBLE_RIVALS_DIR", str(ROOT)))
@@ -279,15 +279,7 @@ def test_bad_flags_of_the_rivals_fail_in_one_line(script, flags, message):
 
 
 def test_the_sweep_knows_the_rivals():
-    import subprocess
-
-    proc = subprocess.run(
-        [sys.executable, "scripts/sweep.py", "list", "--variants", "qpa", "surf", "rune", "--seeds", "1"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = run_script("scripts/sweep.py", "list", "--variants", "qpa", "surf", "rune", "--seeds", "1")
     assert [line.split("\t")[1].split()[1] for line in proc.stdout.splitlines()] == [
         "pebble_qpa.py",
         "pebble_surf.py",

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, SMALL, SMALL_FLAGS, argv, read_csv
+from conftest import ROOT, SMALL, SMALL_FLAGS, argv, read_csv, run_script
 from test_resume import assert_same_run
 
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -45,9 +45,7 @@ def test_cells_commands_and_run_directories():
 
 
 def test_unknown_variants_are_refused():
-    proc = subprocess.run(
-        [sys.executable, "scripts/sweep.py", "list", "--variants", "kmeans"], cwd=ROOT, capture_output=True, text=True
-    )
+    proc = run_script("scripts/sweep.py", "list", "--variants", "kmeans", check=False)
     assert proc.returncode == 2 and "unknown variants ['kmeans']" in proc.stderr
 
 
