@@ -291,7 +291,8 @@ def counted(n: int, noun: str) -> str:
 
 
 def label(variant: str, budget: int, n: int) -> str:
-    return f"{variant} ({budget} labels, {counted(n, 'seed')})" if budget else f"{variant} ({counted(n, 'seed')})"
+    labels = f"{budget} labels, " if budget else ""
+    return f"{variant} ({labels}{counted(n, 'seed')})"
 
 
 def save(fig, path: Path, formats, dpi: int = 150) -> list:
