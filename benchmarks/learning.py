@@ -392,7 +392,7 @@ def summary(env: str, table: dict, random_returns: list, runs: list, missing: li
 
     def held_out(t: Scores, field: str, digits: int) -> str:
         values = on_main(t, field)
-        kept, scored = int((~np.isnan(values)).sum()), int((~np.isnan(getattr(t, field))).sum())
+        kept, scored = (~np.isnan(values)).sum(), (~np.isnan(getattr(t, field))).sum()
         return ci(values, digits=digits) + (f" ({kept} of {counted(scored, 'seed')})" if kept < scored else "")
 
     for name, t in table.items():
