@@ -188,6 +188,13 @@ def expected_minutes(done: list):
     return lambda r: float(np.median(walls.get((r.cell.env, r.name)) or walls.get(r.cell.env) or walls.get(None, [0])))
 
 
+def known(opts, runs: list) -> list:
+    """The finished runs that --hours expects a run's wall time from: the whole grid's, whatever --env, --arms and
+    --seeds pick (a sitting that names one arm's next seed knows its earlier seeds), and this invocation's."""
+    grid = planned(argparse.Namespace(**{**vars(opts), "env": None, "arms": None, "seeds": None}))
+    return [f for f in map(finished, {r.run_dir: r for r in grid + runs}.values()) if f is not None]
+
+
 def archive(run: Planned, scores: dict) -> None:
     """Copies a finished run's small files and its held-out scores to its archived copy, once."""
     if run.kept is None or run.kept == run.run_dir or (run.kept / DONE).exists():
@@ -577,7 +584,7 @@ def main(argv=None) -> int:
         deadline = None if opts.hours is None else start + 3600 * opts.hours
 
         def run_and_keep(r: Planned):
-            took = expected_minutes([f for f in map(finished, runs) if f is not None])
+            took = expected_minutes(known(opts, runs))
             if deadline is not None and time.time() + 60 * took(r) > deadline:
                 return None  # it would not finish in this sitting: left for the next, not started and lost
             code = run_one(r.command, r.log)

@@ -1,6 +1,7 @@
 """benchmarks/learning.py: its plan of runs, resuming, and the table it writes (on hand-made run directories)."""
 
 import json
+import re
 import sys
 
 import numpy as np
@@ -304,7 +305,32 @@ def test_hours_starts_only_the_runs_that_end_within_the_sitting(tmp_path, monkey
     assert "Not finished, left out: uniform seed 4." in (tmp_path / "out" / "walker_walk" / "summary.md").read_text()
     with pytest.raises(SystemExit):
         learning.main([*argv, "--hours", "0"])
+    # a sitting that names one seed alone knows the arm's other finished seeds: 12 minutes left, 25 expected
+    ran.clear()
+    assert learning.main(kept_argv(tmp_path, ["uniform"], [4]) + ["--workers", "1", "--hours", "0.2"]) == 1
+    assert ran == [] and "1 runs not started" in capsys.readouterr().out  # and none finished to report: exit 1
     # another task with nothing finished is expected to take what the finished runs took (25 min), not 0
     cheetah = learning.planned(parse("--env", "cheetah_run", "--arms", "uniform", "--seeds", "1"))[0]
     assert learning.expected_minutes([learning.finished(first)])(cheetah) == 25.0
     assert learning.expected_minutes([])(cheetah) == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", ["walker_walk", "cheetah_run"])
+def test_the_committed_summary_is_the_report_of_the_archived_runs_it_lists(env, tmp_path):
+    """docs/learning/{env}/summary.md is what --report writes from the committed archive alone (an empty runs
+    folder): every table, statistic and wall time, from the runs its cost table lists, so a number edited by hand, a
+    stale summary or a change to the statistics fails here. The random policy's line is left out: it comes from
+    episodes of the env, not from the archive. Runs archived after the summary was written are not in its list."""
+    committed = (ROOT / "docs" / "learning" / env / "summary.md").read_text()
+    listed = set(re.findall(r"^\| (\w+) \| (\d+) \| ", committed.split("| run | seed | wall time (min) |")[1], re.M))
+    opts = parse("--env", env, "--output-dir", str(tmp_path), "--report")
+    ran = [r for r in map(learning.finished, learning.planned(opts)) if r and (r.name, str(r.cell.seed)) in listed]
+    assert len(ran) == len(listed) > 10
+    missing = re.search(r"^Not finished, left out: (.*)\.$", committed, re.M)
+    end = learning.resolved(env, opts.preset).num_train_steps
+    table = learning.scores(ran, end, {r.run_dir: learning.reward_scores(r, opts) for r in ran})
+    invocation = committed.split("Command:\n\n    ")[1].strip()
+    text = learning.summary(env, table, [0.0], ran, missing[1].split(", ") if missing else [], end, invocation)
+    random_policy = re.compile(r"^Random policy .*$", re.M)
+    assert random_policy.sub("", text) == random_policy.sub("", committed)
