@@ -3,6 +3,14 @@
     python benchmarks/throughput.py                      # walker_walk and quadruped_walk, fp32 and bf16
     python benchmarks/throughput.py --envs walker_walk --reps 5 --out bench-out/throughput.md
     python benchmarks/throughput.py --envs walker_walk --skip-phases --share 1 2 4   # compile and sharing only
+    python benchmarks/throughput.py --preset small --threads 1 --out bench-out/floors.md  # each phase beside its floor
+    python benchmarks/throughput.py --preset small --crawl --envs quadruped_walk      # threads beside a busy core
+
+--preset: every phase of a run at that preset (SAC step, update, pre-training step and its k-NN, acting, r_hat,
+env step, an evaluation episode, a session's sampling, reward epoch and relabelling) beside its floor: the same
+matrix products timed bare on the same thread, interleaved with it (benchmarks/floor.py); then a torch.profiler
+breakdown of the SAC-phase step and the eager/compile table at that preset. --crawl: SAC updates/s on one thread,
+on every core and on the scripts' default thread count, alone and beside a process that keeps one core busy.
 
 Phases: env step, acting, r_hat per step, SAC phase step (minibatch + update + act + env step + r_hat +
 buffer writes), pre-training step (the same with the k-NN intrinsic reward over 10k stored states), and a
@@ -38,9 +46,13 @@ import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
 import pebble_uniform as pu  # noqa: E402
-from common import speed  # noqa: E402
-from common.env import DMCEnv  # noqa: E402
+import common  # noqa: E402
+from common import speed, threads  # noqa: E402
+from common.env import DMCEnv, evaluate  # noqa: E402
 from common.teacher import Teacher  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import floor  # noqa: E402
 
 CPU = torch.device("cpu")
 
@@ -269,14 +281,15 @@ def bench_env(env_name: str, reps: int, device: torch.device) -> tuple:
     }
 
 
-def bench_modes(env_name: str, reps: int, device: torch.device) -> dict:
+def bench_modes(env_name: str, reps: int, device: torch.device, preset: str = "paper") -> dict:
     """Seconds per env step of the SAC phase and of pre-training, fp32, eager against --compile (and, on CUDA,
     --compile --cudagraphs), interleaved in one run; the first calls, which compile, are warm-up."""
     rng = np.random.default_rng(0)
     modes = {"eager": {}, "compile": dict(compile=True)}
     if device.type == "cuda":
         modes["cudagraphs"] = dict(compile=True, cudagraphs=True)
-    ws = {m: workload(env_name, pu.resolve(pu.Args(env=env_name, **flags)), device, rng) for m, flags in modes.items()}
+    args = {m: pu.resolve(pu.Args(env=env_name, preset=preset, **flags)) for m, flags in modes.items()}
+    ws = {m: workload(env_name, a, device, rng) for m, a in args.items()}
     t = time.perf_counter()
     for w in ws.values():
         w.sac(), w.pretrain()
@@ -330,6 +343,235 @@ def peak_memory(env_name: str, capacity: int, device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
+# ---------------------------------------------------------------------------------------------- floors (--preset)
+def old_knn(x: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+    """The k-NN distance as the scripts computed it before 2026-12-22: torch.cdist, then topk over every distance."""
+    return torch.cdist(x, ref).topk(k + 1, dim=1, largest=False).values[:, k]
+
+
+def old_agent(obs_dim: int, act_dim: int, args, device: torch.device):
+    """The SAC agent as the scripts made it before 2026-12-22: torch's own Adam step, ReLUs out of place."""
+    agent = pu.SAC(obs_dim, act_dim, args, device)
+    for net in (agent.actor, agent.critic, agent.critic_target):
+        for m in net.modules():
+            if isinstance(m, nn.ReLU):
+                m.inplace = False
+    fused = lambda params, lr: torch.optim.Adam(params, lr=lr, fused=True)  # noqa: E731
+    agent.actor_opt, agent.critic_opt = (
+        fused(agent.actor.parameters(), args.actor_lr),
+        fused(agent.critic.parameters(), args.critic_lr),
+    )
+    agent.alpha_opt = fused([agent.log_alpha], args.alpha_lr)
+    return agent
+
+
+def phases(env_name: str, args, device: torch.device, rng) -> dict:
+    """{name: one call} of each phase of a run at args' configuration, as the loop takes it."""
+    w = workload(env_name, args, device, rng)
+    od, ad = w.env.obs_dim, w.env.act_dim
+    eval_env = DMCEnv(env_name, 1)
+    states = w.pre_buf.obs[: w.pre_buf.size]
+    batch = states[torch.from_numpy(rng.integers(0, len(states), args.batch_size))]
+    big = pu.ReplayBuffer(args.replay_buffer_capacity, od, ad, device)
+    fill_buffer(big, args.replay_buffer_capacity, rng)
+    prefs = pu.PreferenceBuffer(args.max_feedback, args.segment, od + ad, device)
+    shape = (args.max_feedback, args.segment, od + ad)
+    prefs.add(*(rng.normal(size=shape).astype(np.float32) for _ in range(2)), rng.integers(0, 2, args.max_feedback))
+    for _ in range(2 * w.env.episode_length):  # two real episodes in the query pool
+        w.extras(rng.uniform(-1, 1, ad).astype(np.float32))
+
+    def session_sampling():
+        q = pu.sample_uniform(w.pool, args.reward_batch, args, rng)
+        Teacher().label(q.r1, q.r2, rng)
+
+    sa = torch.zeros(1, od + ad, device=device)
+    before = old_agent(od, ad, args, device)
+    return {
+        "SAC phase, one env step": w.sac,
+        "SAC update alone": lambda: w.agent.update(*w.buf.sample(args.batch_size, rng), update_target=True),
+        "SAC update before: torch's Adam step, ReLU out of place": lambda: before.update(
+            *w.buf.sample(args.batch_size, rng), update_target=True
+        ),
+        f"pre-training, one env step (k-NN over {len(states) // 1000}k states)": w.pretrain,
+        f"k-NN over {len(states) // 1000}k states, batch {args.batch_size}": lambda: pu.knn_distance(
+            batch, states, args.top_k
+        ),
+        "k-NN before: cdist, topk over every distance": lambda: old_knn(batch, states, args.top_k),
+        "acting, stochastic, batch 1": lambda: w.agent.act(w.obs, deterministic=False),
+        "r_hat per env step, batch 1": lambda: w.model.predict(sa),
+        "env step (random actions)": lambda: w.env.step(rng.uniform(-1, 1, ad).astype(np.float32))[2] and w.env.reset(),
+        "evaluation, one episode": lambda: evaluate(eval_env, w.agent, 1),
+        f"session: sample {args.reward_batch} pairs + teacher": session_sampling,
+        f"session: reward epoch over {args.max_feedback} labels": lambda: pu.train_reward_epoch(w.model, prefs, rng),
+        f"session: relabel {args.replay_buffer_capacity // 1000}k transitions": lambda: big.relabel(w.model),
+    }
+
+
+def bench_floors(env_name: str, preset: str, reps: int, device: torch.device) -> list:
+    """(phase, seconds, floor seconds or None, floor GFLOP) of every phase at the preset: each phase timed
+    interleaved with its floor (benchmarks/floor.py: its matrix products alone), medians of reps."""
+    rng = np.random.default_rng(0)
+    args = pu.resolve(pu.Args(env=env_name, preset=preset))
+    rows = []
+    for name, fn in phases(env_name, args, device, rng).items():
+        fn()  # warm: first calls allocate
+        products = floor.record(fn)
+        few = max(3, reps // 5) if name.startswith(("evaluation", "session: r")) else reps
+        if not products:
+            rows.append((name, statistics.median(timed(fn, few, device, 1)), None, 0.0))
+            continue
+        t = interleaved({"phase": fn, "floor": floor.replay(products, device)}, few, device, warmup=1)
+        rows.append((name, t["phase"], t["floor"], floor.flops(products) / 1e9))
+    return rows
+
+
+def floors_table(env_name: str, preset: str, rows: list) -> list:
+    lines = ["", f"{env_name}, --preset {preset}", ""]
+    lines += [
+        "| phase | time | floor: its matrix products alone | phase / floor | floor GFLOP/s |",
+        "|---|---|---|---|---|",
+    ]
+    for name, t, f, gflop in rows:
+        ratio = f"{t / f:.2f}x" if f else "-"
+        rate = f"{gflop / f:.0f}" if f else "-"
+        lines.append(f"| {name} | {duration(t)} | {duration(f) or 'no products'} | {ratio} | {rate} |")
+    return lines
+
+
+OPTIMISER = "update: optimiser (three fused Adam steps, zero_grad)"
+
+
+def breakdown(env_name: str, preset: str, steps: int, device: torch.device) -> list:
+    """The SAC phase's env step under torch.profiler, in parts: acting, sampling, the update's forward, backward and
+    optimiser (each as its matrix products and the rest), env step with r_hat and the buffer writes, and what no
+    profiled op accounts for (Python, the dispatcher). Milliseconds per step, profiled (the profiler adds its own)."""
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    rng = np.random.default_rng(0)
+    args = pu.resolve(pu.Args(env=env_name, preset=preset))
+    w = workload(env_name, args, device, rng)
+
+    def step():
+        with record_function("acting"):
+            a = w.agent.act(w.obs, deterministic=False)
+        with record_function("sampling"):
+            batch = w.buf.sample(args.batch_size, rng)
+        with record_function("update"):
+            w.agent.update(*batch, update_target=w.step % 2 == 0)
+        with record_function("env step, r_hat, buffer writes"):
+            w.extras(a)
+        w.step += 1
+
+    for _ in range(5):
+        step()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        with record_function("STEPS"):
+            for _ in range(steps):
+                step()
+    events = prof.events()
+    total = next(e for e in events if e.name == "STEPS").cpu_time_total
+    parts = {}
+
+    def add(key: str, us: float) -> None:
+        parts[key] = parts.get(key, 0.0) + us
+
+    def products(e) -> float:
+        return (
+            e.cpu_time_total
+            if e.name in ("aten::mm", "aten::addmm", "aten::bmm")
+            else sum(map(products, e.cpu_children))
+        )
+
+    for region in (e for e in events if e.name in ("acting", "sampling", "update", "env step, r_hat, buffer writes")):
+        if region.name != "update":
+            add(region.name, region.cpu_time_total)
+            continue
+        for child in region.cpu_children:
+            if child.name.startswith("Optimizer"):
+                add(OPTIMISER, child.cpu_time_total)
+                continue
+            kind = "backward" if "autograd" in child.name or "Backward" in child.name else "forward"
+            gemm = products(child)
+            add(f"update: {kind}, matrix products", gemm)
+            add(f"update: {kind}, other ops", child.cpu_time_total - gemm)
+        outside = region.cpu_time_total - sum(c.cpu_time_total for c in region.cpu_children)
+        add("update: Python and dispatch between ops", outside)
+    add("loop Python between the parts", total - sum(parts.values()))
+    order = ["acting", "sampling"]
+    order += [f"update: {k}, {m}" for k in ("forward", "backward") for m in ("matrix products", "other ops")]
+    order += [OPTIMISER, "update: Python and dispatch between ops", "env step, r_hat, buffer writes"]
+    lines = ["", f"{env_name}, --preset {preset}: one SAC-phase env step under torch.profiler, {steps} steps", ""]
+    lines += ["| part | ms per step | share |", "|---|---|---|"]
+    for key in order + ["loop Python between the parts"]:
+        us = parts.get(key, 0.0) / steps
+        lines.append(f"| {key} | {us / 1e3:.2f} | {100 * us * steps / total:.0f}% |")
+    lines.append(f"| the step, profiled | {total / steps / 1e3:.2f} | 100% |")
+    return lines + dispatch_floor(w, args, rng)
+
+
+def dispatch_floor(w, args, rng) -> list:
+    """What the SAC update's ops other than its products cost at the least: their count (aten ops dispatched, views
+    included) times the time of the cheapest op there is (a one-element add), measured here."""
+    update = lambda: w.agent.update(*w.buf.sample(args.batch_size, rng), update_target=True)  # noqa: E731
+    rec = floor.recording(update)
+    one = torch.ones(1)
+    each = statistics.median(timed(lambda: [one.add_(1) for _ in range(100)], 9)) / 100
+    others = rec.ops - len(rec.products)
+    return [
+        "",
+        f"The SAC update dispatches {rec.ops} aten ops, {len(rec.products)} of them matrix products. The cheapest op "
+        f"(an in-place add to a one-element tensor) costs {each * 1e6:.1f} us here, so the other {others} cost at "
+        f"least {others * each * 1e3:.1f} ms per update whatever their size: eager PyTorch's floor above the products.",
+    ]
+
+
+BUSY_LOOP = "import time\nend = time.time() + {s}\nwhile time.time() < end: pass"
+
+
+def update_rate(env_name: str, preset: str, seconds: float) -> float:
+    """SAC updates per second at the preset over `seconds`, on the threads this process has."""
+    rng = np.random.default_rng(0)
+    args = pu.resolve(pu.Args(env=env_name, preset=preset))
+    w = workload(env_name, args, CPU, rng)
+    update = lambda: w.agent.update(*w.buf.sample(args.batch_size, rng), update_target=True)  # noqa: E731
+    for _ in range(5):
+        update()
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        update()
+        n += 1
+    return n / (time.perf_counter() - start)
+
+
+def crawl(env_name: str, preset: str, seconds: float) -> list:
+    """SAC updates/s at the preset on 1 thread, on every core, and on the default (--num-threads 0, common.threads),
+    alone and beside a process that keeps one core busy: each in a fresh process (torch's thread pool is made once)."""
+    cores = os.cpu_count() or 1
+    lines = ["", f"{env_name}, --preset {preset}: SAC updates/s, alone and beside one busy core", ""]
+    lines += ["| threads | alone | beside a busy core | slowdown |", "|---|---|---|---|"]
+    for label, count in (("1", 1), (str(cores), cores), ("default (--num-threads 0)", 0)):
+        rates = []
+        for neighbour in (False, True):
+            busy = None
+            if neighbour:
+                code = BUSY_LOOP.format(s=seconds + 30)
+                busy = subprocess.Popen([sys.executable, "-c", code])
+                time.sleep(0.5)
+            env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+            cmd = [sys.executable, __file__, "--update-rate", env_name, "--preset", preset, "--seconds", str(seconds)]
+            proc = subprocess.run(cmd + ["--threads", str(count)], capture_output=True, text=True, env=env)
+            if busy is not None:
+                busy.kill()
+                busy.wait()
+            if proc.returncode != 0:
+                raise SystemExit(f"the update-rate process failed: {proc.stderr[-2000:]}")
+            got = json.loads(proc.stdout.strip().splitlines()[-1])
+            rates.append(f"{got['rate']:.0f} on {got['threads']}")
+        a, b = (float(r.split()[0]) for r in rates)
+        lines.append(f"| {label} | {rates[0]} | {rates[1]} | {a / b:.1f}x |")
+    return lines
+
+
 def duration(t) -> str:
     """A measured time per operation as ms and a rate, or seconds; blank where not measured."""
     if t is None:
@@ -358,12 +600,34 @@ def main():
         help="numbers of runs to start together on the device (default 1 2 4 on CUDA, none on the CPU)",
     )
     p.add_argument("--share-flags", default=SHARE_FLAGS, help="the shared runs' flags (default: %(default)s)")
+    p.add_argument(
+        "--preset",
+        choices=["small", "paper"],
+        help="each phase at this preset beside its floor (its matrix products alone), and the SAC step's breakdown",
+    )
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: the scripts' default, common.threads)")
+    p.add_argument("--crawl", action="store_true", help="with --preset: SAC updates/s alone and beside a busy core")
+    p.add_argument("--seconds", type=float, default=10.0, help="--crawl: seconds each rate is measured over")
     p.add_argument("--memory-only", metavar="ENV", help=argparse.SUPPRESS)
+    p.add_argument("--update-rate", metavar="ENV", help=argparse.SUPPRESS)
     opts = p.parse_args()
     device = torch.device(opts.device)
+    torch.set_num_threads(threads.choose(opts.threads))
+    if opts.update_rate:
+        rate = update_rate(opts.update_rate, opts.preset or "small", opts.seconds)
+        print(json.dumps({"rate": rate, "threads": torch.get_num_threads()}))
+        return
+    if opts.crawl:
+        return write(
+            [f"{common.cpu_kind()}, {os.cpu_count()} cores"]
+            + crawl(opts.envs[0], opts.preset or "small", opts.seconds),
+            opts.out,
+        )
     if opts.memory_only:
         print(json.dumps({"peak_gib": peak_memory(opts.memory_only, 1_000_000, device)}))
         return
+    if opts.preset:
+        return write(floors(opts, device), opts.out)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     lines = [f"torch {torch.__version__}, {name}, hidden 1024x2, batch 1024"]
     summary = {}
@@ -389,19 +653,7 @@ def main():
                 f"{s['sac_ratio_bf16']:.2f}x | {s['relabel_1m_s']:.2f} s | {s['peak_gib_1m']:.2f} GiB |"
             )
     if not opts.no_modes:
-        lines += ["", "| env | phase (fp32, one env step) | eager | compile | cudagraphs | compile / eager |"]
-        lines.append("|---|---|---|---|---|---|")
-        for env_name in opts.envs:
-            m = bench_modes(env_name, opts.reps, device)
-            summary.setdefault(env_name, {})["modes"] = {f"{k[0]} {k[1]}": v for k, v in m["times"].items()}
-            summary[env_name]["first_calls_s"] = m["first_calls_s"]
-            for phase, label in (("sac", "SAC phase"), ("pretrain", "pre-training")):
-                t = {mode: m["times"].get((mode, phase)) for mode in ("eager", "compile", "cudagraphs")}
-                lines.append(
-                    f"| {env_name} | {label} | {duration(t['eager'])} | {duration(t['compile'])} | "
-                    f"{duration(t['cudagraphs'])} | {t['compile'] / t['eager']:.2f}x |"
-                )
-            lines.append(f"| {env_name} | first calls of every mode (compilation) | {m['first_calls_s']:.0f} s | | | |")
+        lines += modes_table(opts.envs, opts.reps, device, "paper", summary)
     counts = opts.share if opts.share is not None else ([1, 2, 4] if device.type == "cuda" else [])
     if counts:
         lines += ["", f"Runs sharing the {device.type.upper()}: `{opts.share_flags}`", ""]
@@ -412,12 +664,47 @@ def main():
                 summary.setdefault("share", []).append(r)
                 each = " / ".join(f"{x:.0f}" for x in r["per_run"])
                 lines.append(f"| {n} | {r['threads_each'] or 'default'} | {each} | {r['aggregate']:.0f} |")
+    write(lines, opts.out, summary)
+
+
+def modes_table(envs: list, reps: int, device: torch.device, preset: str, summary: dict) -> list:
+    """The SAC phase's and pre-training's env step, eager against --compile (and --cudagraphs on CUDA)."""
+    lines = ["", "| env | phase (fp32, one env step) | eager | compile | cudagraphs | compile / eager |"]
+    lines.append("|---|---|---|---|---|---|")
+    for env_name in envs:
+        m = bench_modes(env_name, reps, device, preset)
+        summary.setdefault(env_name, {})["modes"] = {f"{k[0]} {k[1]}": v for k, v in m["times"].items()}
+        summary[env_name]["first_calls_s"] = m["first_calls_s"]
+        for phase, label in (("sac", "SAC phase"), ("pretrain", "pre-training")):
+            t = {mode: m["times"].get((mode, phase)) for mode in ("eager", "compile", "cudagraphs")}
+            lines.append(
+                f"| {env_name} | {label} | {duration(t['eager'])} | {duration(t['compile'])} | "
+                f"{duration(t['cudagraphs'])} | {t['compile'] / t['eager']:.2f}x |"
+            )
+        lines.append(f"| {env_name} | first calls of every mode (compilation) | {m['first_calls_s']:.0f} s | | | |")
+    return lines
+
+
+def floors(opts, device: torch.device) -> list:
+    """The --preset report: per env the phases beside their floors, then the SAC step's breakdown."""
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{common.cpu_kind()}"
+    lines = [f"torch {torch.__version__}, {where}, {torch.get_num_threads()} threads, --reps {opts.reps}"]
+    for env_name in opts.envs:
+        lines += floors_table(env_name, opts.preset, bench_floors(env_name, opts.preset, opts.reps, device))
+    for env_name in opts.envs:
+        lines += breakdown(env_name, opts.preset, max(10, opts.reps), device)
+    return lines + ([] if opts.no_modes else modes_table(opts.envs, opts.reps, device, opts.preset, {}))
+
+
+def write(lines: list, out: Path, summary: dict = None) -> None:
+    """Prints the report; with --out also writes it there (and the summary as .json beside it)."""
     text = "\n".join(lines)
     print(text)
-    if opts.out:
-        opts.out.parent.mkdir(parents=True, exist_ok=True)
-        opts.out.write_text(text + "\n")
-        opts.out.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+        if summary is not None:
+            out.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 if __name__ == "__main__":

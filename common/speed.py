@@ -129,9 +129,88 @@ def apply(args, agent, reward_model=None) -> None:
         compile_methods(reward_model, ("member_rewards",), dynamic=True)
 
 
+class Adam(torch.optim.Adam):
+    """torch's Adam with its fused step (one kernel over all the parameters), called with less Python around it: at
+    the CPU presets torch's own step() costs several times its kernel (docs/speed.md). Once every parameter has its
+    state, step() makes torch's two calls itself, the step counters' add and the fused kernel, with the same lists in
+    the same order and the same hyperparameters, so the parameters and the state are torch's bit for bit
+    (tests/test_speed_kernels.py); anything else (the first step, a closure, amsgrad, a grad scaler, several groups)
+    goes to torch's step(). zero_grad drops the gradients (set_to_none, torch's default) without its profiler
+    wrapping. state_dict and load_state_dict are torch's: checkpoints are unchanged."""
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        group = self.param_groups[0]
+        params = [p for p in group["params"] if p.grad is not None]
+        plain = closure is None and len(self.param_groups) == 1 and group["fused"] and not group["amsgrad"]
+        plain = plain and not group["maximize"] and not torch.is_tensor(group["lr"]) and group["weight_decay"] == 0
+        if not (plain and params and all(p in self.state for p in params)):
+            return super().step(closure)
+        states = [self.state[p] for p in params]
+        steps = [s["step"] for s in states]
+        beta1, beta2 = group["betas"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params,
+            [p.grad for p in params],
+            [s["exp_avg"] for s in states],
+            [s["exp_avg_sq"] for s in states],
+            [],
+            steps,
+            amsgrad=False,
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=0.0,
+            eps=group["eps"],
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
+        return None
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        if not set_to_none:
+            return super().zero_grad(False)
+        for group in self.param_groups:
+            for p in group["params"]:
+                p.grad = None
+
+
 def adam(params, lr: float) -> torch.optim.Adam:
-    """torch Adam with its fused step: one kernel over all the parameters (docs/speed.md)."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+    """torch Adam with its fused step: one kernel over all the parameters, and little Python (Adam above)."""
+    return Adam(params, lr=lr, fused=True)
+
+
+MM_ROWS = 25  # torch.cdist takes its matmul path (use_mm_for_euclid_dist_if_necessary) above this many rows
+
+
+def squared_cdist(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """The squares of torch.cdist(x, ref)'s Euclidean distances as its matmul path computes them before its square
+    root: the same augmented product [-2x, |x|^2, 1] [ref, 1, |ref|^2]^T, clamped at 0 (PyTorch's _euclidean_dist).
+    So sqrt(squared_cdist(x, ref)) is torch.cdist(x, ref) bit for bit wherever cdist takes that path, i.e. where x
+    or ref has more than MM_ROWS rows (tests/test_speed_kernels.py); below, cdist subtracts the rows directly."""
+    x_norm, ref_norm = x.pow(2).sum(-1, keepdim=True), ref.pow(2).sum(-1, keepdim=True)
+    x_ = torch.cat([x.mul(-2), x_norm, torch.ones_like(x_norm)], -1)
+    ref_ = torch.cat([ref, torch.ones_like(ref_norm), ref_norm], -1)
+    return (x_ @ ref_.mT).clamp_min_(0)
+
+
+SELECT_BLOCK = 64  # columns per block of `smallest` (docs/speed.md measured 32-256)
+
+
+def smallest(d: torch.Tensor, k: int, block: int = SELECT_BLOCK) -> torch.Tensor:
+    """The k smallest values of each row of a finite 2-D d, ascending: d.topk(k, largest=False).values bit for bit,
+    several times faster on the CPU for long rows. Each row's columns are cut into blocks; the k smallest values of a
+    row lie in the k blocks with the smallest minima (a block holding one of them has a minimum no larger than it, and
+    at most k blocks can; ties give equal values), so topk runs over those k blocks and the leftover columns only."""
+    n_blocks = d.shape[1] // block
+    if n_blocks <= k:
+        return d.topk(k, dim=1, largest=False).values
+    blocks = d[:, : n_blocks * block].unflatten(1, (n_blocks, block))  # a view: the rows' columns in blocks
+    chosen = blocks.amin(-1).topk(k, dim=1, largest=False).indices
+    candidates = blocks.gather(1, chosen.unsqueeze(-1).expand(-1, -1, block)).flatten(1)
+    return torch.cat([candidates, d[:, n_blocks * block :]], 1).topk(k, dim=1, largest=False).values
 
 
 def to_device(x, device: torch.device) -> torch.Tensor:
