@@ -125,7 +125,8 @@ class RunArgs:
     torch_deterministic: bool = True
     """deterministic torch kernels (cuDNN and torch.use_deterministic_algorithms)"""
     num_threads: int = 0
-    """torch CPU threads (0: torch's default); use 1 per job when running jobs side by side"""
+    """torch CPU threads (0: every core on an idle machine, one thread, with a warning, beside a busy core or another
+    run: common/threads.py); give a number for logs that must not depend on the machine's load"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """matmul precision of the SAC and reward networks (bf16: autocast, fp32 master weights)"""
     capture_video: bool = False

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 import common
-from common import checkpoint
+from common import checkpoint, threads
 from common.config import pretrain_end, renders, validate
 from common.env import DMCEnv
 from common.logger import Console, RunLogger, write_mp4
@@ -287,6 +287,7 @@ class Run:
         """The train.csv row of the episode that just ended (none for the episodes of random seed steps):
         update_means are its updates' mean metrics; target_entropy SAC's (None: no such column)."""
         p = self.progress
+        threads.watch()  # one thread from here on if another process now keeps a core busy (common/threads.py)
         if p.step <= getattr(self.args, "num_seed_steps", 0):
             return
         row = dict(update_means, step=p.step, episode=p.episode, episode_reward=float(p.episode_reward))

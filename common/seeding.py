@@ -5,6 +5,8 @@ import random
 import numpy as np
 import torch
 
+from common import threads
+
 STREAMS = (
     "replay",
     "queries",
@@ -13,12 +15,12 @@ STREAMS = (
 
 
 def seed_everything(seed: int, deterministic: bool, num_threads: int = 0) -> dict:
-    """Seeds python, numpy and torch (CPU and CUDA) and returns one numpy Generator per stream in STREAMS."""
+    """Seeds python, numpy and torch (CPU and CUDA), sets torch's CPU threads (common.threads.choose: --num-threads,
+    0 for the safe default) and returns one numpy Generator per stream in STREAMS."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)  # also seeds every CUDA device
-    if num_threads > 0:
-        torch.set_num_threads(num_threads)
+    torch.set_num_threads(threads.choose(num_threads))
     if deterministic:
         torch.backends.cudnn.deterministic = True
         torch.backends.cudnn.benchmark = False
