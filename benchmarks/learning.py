@@ -23,9 +23,10 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import subprocess
-import threading
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -128,14 +129,102 @@ def planned(opts) -> list:
     return sorted(out, key=lambda r: r.cell.seed)  # stable: within a seed, the tasks and arms keep their order
 
 
+# ---------------------------------------------------------------------------------------------- the runs, and stops
+EXIT_PREEMPTED = sweep.EXIT_PREEMPTED  # a run stopped by a signal: checkpointed, the same command resumes it
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1)
+# A run starts under this supervisor, in a session of its own: it passes the first stop signal it gets on to the
+# run as one SIGTERM and ignores the rest, and it asks the kernel for a SIGTERM when this tool dies (PR_SET_PDEATHSIG:
+# kill -9 too; the kernel may send it once per thread of the tool, hence the supervisor). It exits as the run did.
+LAUNCH = """
+import ctypes, os, signal, subprocess, sys
+run, told = None, []
+def tell(*_):
+    if not told:
+        told.append(1)
+        if run is not None:
+            run.send_signal(signal.SIGTERM)
+for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1):
+    signal.signal(sig, tell)
+run = subprocess.Popen(sys.argv[2:])
+prctl = getattr(ctypes.CDLL(None), "prctl", None)
+if prctl is not None:
+    prctl(1, int(signal.SIGTERM))
+if told or os.getppid() != int(sys.argv[1]):  # told before the run started, or the tool already gone
+    told.clear()
+    tell()
+code = run.wait()
+sys.exit(code if code >= 0 else 128 - code)
+"""
+
+
+class Children:
+    """The runs in progress, each under its supervisor (LAUNCH) in a session of its own: a Ctrl-C, a SIGHUP or a
+    signal to this tool's process group reaches this tool alone, and this tool tells each run to stop exactly once
+    (SIGTERM: it checkpoints and exits with EXIT_PREEMPTED), whatever stopped it (SIGTERM, SIGINT, SIGHUP, SIGUSR1;
+    SIGKILL through the kernel's parent-death signal to the supervisor). Once stopping, no run starts; further
+    signals are answered with a line, not sent on (the scripts take a second signal as 'stop at once, no
+    checkpoint'). A job-wide signal (Slurm's scancel signals every process of the job) reaches a run twice within
+    milliseconds: its harness takes that as one stop (common/checkpoint.py)."""
+
+    def __init__(self):
+        self.running, self.told, self.stopped_by = {}, set(), None
+
+    def tell(self, proc: subprocess.Popen) -> None:
+        if proc.pid not in self.told:
+            self.told.add(proc.pid)
+            try:
+                proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    def on_signal(self, signum, frame) -> None:
+        if self.stopped_by is not None:
+            print(f"already stopping: waiting for {len(self.running)} runs to checkpoint", file=sys.stderr)
+            return
+        self.stopped_by = signum
+        name = signal.Signals(signum).name
+        print(f"{name}: telling {len(self.running)} runs to checkpoint and stop; none starts", file=sys.stderr)
+        for proc in list(self.running.values()):
+            self.tell(proc)
+
+    def start(self, command: list, log) -> int:
+        """Runs `command` to its end and returns its exit status; None if stopping (not started)."""
+        if self.stopped_by is not None:
+            return None
+        argv = [sys.executable, "-c", LAUNCH, str(os.getpid()), *command]
+        env = {**os.environ, **ONE_THREAD}
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.running[proc.pid] = proc
+        if self.stopped_by is not None:  # a signal came between the check above and the start
+            self.tell(proc)
+        try:
+            return proc.wait()
+        finally:
+            self.running.pop(proc.pid, None)
+
+    def run(self, jobs: list, workers: int, fn) -> list:
+        """fn(job) for every job in `workers` threads, with the stop signals caught meanwhile (in the main thread)."""
+        main = threading.current_thread() is threading.main_thread()
+        before = {sig: signal.signal(sig, self.on_signal) for sig in STOP_SIGNALS} if main else {}
+        try:
+            with ThreadPoolExecutor(workers) as pool:
+                return list(pool.map(fn, jobs))
+        finally:
+            for sig, handler in before.items():
+                signal.signal(sig, handler)
+
+
+CHILDREN = Children()
+
+
 def run_one(command: list, log: Path) -> int:
+    """Runs one command of the grid (its output appended to `log`) to its end: its exit status, None if not started
+    (stopping)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as f:
         f.write(f"$ {shlex.join(command)}\n")
         f.flush()
-        return subprocess.run(
-            command, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, **ONE_THREAD}
-        ).returncode
+        return CHILDREN.start(command, f)
 
 
 def evaluations(run_dir: Path) -> tuple:
@@ -593,11 +682,18 @@ def main(argv=None) -> int:
                     archive(r, reward_scores(r, opts))
             return code
 
-        with ThreadPoolExecutor(opts.workers) as pool:
-            codes = list(pool.map(run_and_keep, todo))
-        failed = [(r.log, c) for r, c in zip(todo, codes) if c not in (0, None)]
+        codes = CHILDREN.run(todo, opts.workers, run_and_keep)
+        stopped = CHILDREN.stopped_by is not None
+        failed = [
+            (r.log, c) for r, c in zip(todo, codes) if c not in (0, None) and not (stopped and c == EXIT_PREEMPTED)
+        ]
         for log, code in failed:
             print(f"failed (exit {code}): see {log}", file=sys.stderr)
+        if stopped:
+            kept = sum(c == EXIT_PREEMPTED for c in codes)
+            name = signal.Signals(CHILDREN.stopped_by).name
+            print(f"stopped by {name}: {kept} runs checkpointed; the same command resumes them", file=sys.stderr)
+            return EXIT_PREEMPTED
         if failed:
             return 1
         if None in codes:

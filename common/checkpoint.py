@@ -4,6 +4,7 @@ signals turned into a checkpoint at the next step."""
 import random
 import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -110,15 +111,22 @@ class Stateful:
             rows[state[f"{k}_at"].to(rows.device)] = state[k].to(rows.device)
 
 
+REPEAT_S = 2.0  # a second stop signal this soon after the first is the same stop, delivered twice
+
+
 def catch_stop_signals() -> list:
     """SIGTERM, SIGINT and SIGUSR1 (Slurm's warning before the time limit) append their number to the returned list,
-    which the loop checks at every step boundary; a second signal stops at once (KeyboardInterrupt)."""
-    stop = []
+    which the loop checks at every step boundary; a second signal stops at once (KeyboardInterrupt), unless it comes
+    within REPEAT_S of the first: that is one stop reaching the run twice (Slurm's scancel signals every process of
+    a job, and a parent such as benchmarks/learning.py passes its own stop on)."""
+    stop, first = [], []
 
     def on_signal(signum, frame):
-        if stop:
+        if stop and time.monotonic() - first[0] > REPEAT_S:
             raise KeyboardInterrupt
-        stop.append(signum)
+        if not stop:
+            stop.append(signum)
+            first.append(time.monotonic())
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
         signal.signal(sig, on_signal)
