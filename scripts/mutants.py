@@ -1,7 +1,7 @@
 """Breaks the code on purpose, one mutant at a time, and checks that a test fails on every one: PEBBLE's schedule
 in pebble_uniform.py against the timeline test (tests/test_timeline.py), the mechanisms of QPA, SURF and RUNE
 against tests/test_rivals.py, king-of-the-hill against tests/test_king.py, PrefPPO's PPO against
-tests/test_pref_ppo.py.
+tests/test_pref_ppo.py, every script's query selection against tests/test_selection.py.
 
     python scripts/mutants.py            # all mutants (about 30 s each on 2 CPU cores; a rival's about 5 s)
     python scripts/mutants.py --list     # their names
@@ -397,7 +397,90 @@ PPO_MUTANTS = {
     ),
 }
 PPO_SCRIPT = ROOT / "pref_ppo.py"
-TABLES = (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS, COMMON_MUTANTS)  # every mutant, by where it goes
+
+# Each script's own query selection reversed, shifted or drawn from the wrong pool: (what, script, text,
+# replacement), tested by tests/test_selection.py on a folder of copies of every script with a selector
+# (CLEANPEBBLE_SELECTION_DIR); that test fails if a script with a selector has no mutant here.
+MOST_DISPUTED = 'chosen = np.argsort(-disagreement(model, candidates), kind="stable")[:n]'
+LEAST_DISPUTED = 'chosen = np.argsort(disagreement(model, candidates), kind="stable")[:n]'
+UNIFORM = "    return sample_uniform(pool, n, args, rng)\n"
+SELECTION_MUTANTS = {
+    "uniform_second_segment_copies_the_first": (
+        "uniform pairs whose second segment is a copy of the first",
+        "pebble_uniform.py",
+        UNIFORM,
+        "    q = sample_uniform(pool, n, args, rng)\n    return Queries(q.sa1, q.sa1, q.r1, q.r1, q.at1, q.at1)\n",
+    ),
+    "ppo_uniform_shifted": (
+        "pref_ppo's uniform draw shifted by one pair",
+        "pref_ppo.py",
+        UNIFORM,
+        "    return Queries(*(part[1:] for part in sample_uniform(pool, n + 1, args, rng)))\n",
+    ),
+    "disagreement_least_disputed": (
+        "the least disputed candidates",
+        "pebble_disagreement.py",
+        MOST_DISPUTED,
+        LEAST_DISPUTED,
+    ),
+    "rune_least_disputed": (
+        "RUNE takes the least disputed candidates",
+        "pebble_rune.py",
+        MOST_DISPUTED,
+        LEAST_DISPUTED,
+    ),
+    "surf_least_disputed": (
+        "SURF takes the least disputed candidates",
+        "pebble_surf.py",
+        MOST_DISPUTED,
+        LEAST_DISPUTED,
+    ),
+    "surf_judged_on_centres": (
+        "SURF ranks its candidates by their centres, not the widened segments",
+        "pebble_surf.py",
+        "disagreement(model, candidates)",
+        "disagreement(model, candidates._replace(sa1=candidates.sa1[:, args.dataaug_window : -args.dataaug_window], "
+        "sa2=candidates.sa2[:, args.dataaug_window : -args.dataaug_window]))",
+    ),
+    "entropy_most_certain": (
+        "the most certain candidates",
+        "pebble_entropy.py",
+        'np.argsort(-mean_member_entropy(model, candidates), kind="stable")',
+        'np.argsort(mean_member_entropy(model, candidates), kind="stable")',
+    ),
+    "extreme_groups_swapped": (
+        "least-disputed firsts paired with most-disputed seconds",
+        "pebble_extreme_disagreement.py",
+        "    return order[:n], order[::-1][:n]",
+        "    return order[::-1][:n], order[:n]",
+    ),
+    "kcenter_nearest_first": (
+        "greedy k-center takes the nearest candidate",
+        "pebble_kcenter.py",
+        "        picks.append(int(np.argmax(nearest)))  # first index on ties",
+        "        picks.append(int(np.argmin(np.where(nearest < 0, np.inf, nearest))))",
+    ),
+    "minmax_budget_by_cluster_size": (
+        "minmax picks spread in proportion to the clusters' sizes, not equally",
+        "pebble_minmax_kmeans.py",
+        "    shares = split_budget(np.bincount(labels, minlength=k), n)",
+        "    shares = np.round(np.bincount(labels, minlength=k) / len(labels) * n).astype(int)",
+    ),
+    "fixed_centroids_one_cluster": (
+        "fixed centroids: every candidate in the first cluster",
+        "pebble_fixed_centroids.py",
+        "    labels, centres = runs[best_attempt(scores, args.score)]",
+        "    labels, centres = runs[best_attempt(scores, args.score)]\n    labels = np.zeros_like(labels)",
+    ),
+    "qpa_whole_history": (
+        "QPA draws from PEBBLE's 100-episode pool, not the last max_reward_buffer_size",
+        "pebble_qpa.py",
+        "        args.max_reward_buffer_size, env.episode_length, env.obs_dim",
+        "        QUERY_POOL_EPISODES, env.episode_length, env.obs_dim",
+    ),
+}
+SELECTORS = sorted({script for _, script, _, _ in SELECTION_MUTANTS.values()})
+TABLES = (MUTANTS, RIVAL_MUTANTS, KING_MUTANTS, PPO_MUTANTS, COMMON_MUTANTS, SELECTION_MUTANTS)  # by where it goes
 
 
 def job(name: str, tmp: Path) -> tuple:
@@ -418,6 +501,12 @@ def job(name: str, tmp: Path) -> tuple:
         _, old, new = KING_MUTANTS[name]
         path.write_text(replaced(SCRIPT.read_text(), old, new, name, SCRIPT.name))
         return KING_TESTS, dict(CLEANPEBBLE_KING_SCRIPT=str(path)), ROOT
+    if name in SELECTION_MUTANTS:
+        _, script, old, new = SELECTION_MUTANTS[name]
+        for selector in SELECTORS:
+            source = (ROOT / selector).read_text()
+            (tmp / selector).write_text(replaced(source, old, new, name, selector) if selector == script else source)
+        return ["tests/test_selection.py"], dict(CLEANPEBBLE_SELECTION_DIR=str(tmp)), ROOT
     if name in MUTANTS:
         path = tmp / SCRIPT.name
         path.write_text(apply(SCRIPT.read_text(), name))

@@ -176,4 +176,5 @@ def test_every_mutant_of_scripts_mutants_py_still_finds_its_text_once(tmp_path):
             "tests/test_rivals.py",
             "tests/test_king.py",
             "tests/test_pref_ppo.py",
+            "tests/test_selection.py",
         )
