@@ -178,3 +178,24 @@ def test_every_mutant_of_scripts_mutants_py_still_finds_its_text_once(tmp_path):
             "tests/test_pref_ppo.py",
             "tests/test_selection.py",
         )
+
+
+@pytest.mark.parametrize(
+    "name, reference",
+    [("disagreement", "pebble_disagreement.py"), ("mean_member_entropy", "pebble_entropy.py")],
+)
+def test_every_copy_of_a_reference_score_is_the_references_text(name, reference):
+    """The selectors that rank by a reference selector's score (RUNE, SURF, extreme disagreement and k-center's
+    prefilters) hold that score's function as the reference script writes it, line for line, inside their own
+    selection regions; tests/test_selection.py pins what they do with it."""
+
+    def source(script: str):
+        text = (ROOT / script).read_text()
+        found = [n for n in ast.parse(text).body if isinstance(n, ast.FunctionDef) and n.name == name]
+        return ast.get_source_segment(text, found[0]) if found else None
+
+    copies = {p.name: source(p.name) for p in sorted(ROOT.glob("pebble_*.py")) if p.name != reference}
+    copies = {k: v for k, v in copies.items() if v is not None}
+    assert len(copies) >= (4 if name == "disagreement" else 1)
+    for script, text in copies.items():
+        assert text == source(reference), f"{script}'s {name} is not {reference}'s"
