@@ -144,6 +144,7 @@ class Adam(torch.optim.Adam):
         params = [p for p in group["params"] if p.grad is not None]
         plain = closure is None and len(self.param_groups) == 1 and group["fused"] and not group["amsgrad"]
         plain = plain and not group["maximize"] and not torch.is_tensor(group["lr"]) and group["weight_decay"] == 0
+        plain = plain and not group.get("capturable") and not group.get("differentiable")
         if not (plain and params and all(p in self.state for p in params)):
             return super().step(closure)
         states = [self.state[p] for p in params]
@@ -196,7 +197,7 @@ def squared_cdist(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return (x_ @ ref_.mT).clamp_min_(0)
 
 
-SELECT_BLOCK = 64  # columns per block of `smallest` (docs/speed.md measured 32-256)
+SELECT_BLOCK = 64  # columns per block of `smallest` (the fastest of 64, 128 and 256 on rows of 1k-60k columns)
 
 
 def smallest(d: torch.Tensor, k: int, block: int = SELECT_BLOCK) -> torch.Tensor:
