@@ -162,8 +162,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 def mlp(in_dim: int, hidden: int, depth: int, out_dim: int) -> nn.Sequential:
-    """ReLU MLP; its output layer stays fp32 under bf16 autocast (common.speed.fp32). The ReLUs work in place on their
-    layer's output, which no gradient needs (the same numbers, one allocation and pass fewer: docs/speed.md)."""
+    """ReLU MLP (ReLUs in place: no gradient needs a layer's output); its output layer fp32 under bf16 autocast."""
     layers, d = [], in_dim
     for _ in range(depth):
         layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
@@ -339,10 +338,8 @@ class ReplayBuffer(Stateful):
 
 # -------- Unsupervised pre-training: k-NN state-entropy reward --------------------------------------------------------
 def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = KNN_CHUNK) -> torch.Tensor:
-    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0): torch.cdist's
-    distance. Where cdist computes it through a matrix product (x of more than MM_ROWS rows) the k+1 are selected
-    as squares and only theirs rooted (common.speed.squared_cdist, smallest); a column view of them, as it always
-    was: the reductions over it (RunningStd) depend on its layout."""
+    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0): cdist's,
+    selected as squares where cdist takes its product path (common.speed); a column view (RunningStd's rounding)."""
     few = len(x) <= speed.MM_ROWS  # cdist may then compute a chunk's distances directly, not through a product
     best = None
     for s in range(0, len(ref), chunk):
@@ -442,8 +439,7 @@ class RewardEnsemble(nn.Module):
 
     @torch.inference_mode()
     def predict(self, x: torch.Tensor) -> torch.Tensor:
-        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting (the mode is
-        set only where it changes: setting it walks every module, a cost per env step)."""
+        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting (set once)."""
         if self.training != self.dropout_when_predicting:
             self.train(self.dropout_when_predicting)
         return self.member_rewards(x).mean(0)

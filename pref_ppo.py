@@ -477,10 +477,8 @@ class EntropyBuffer(Stateful):
 
 # -------- Unsupervised pre-training: k-NN state-entropy reward --------------------------------------------------------
 def knn_distance(x: torch.Tensor, ref: torch.Tensor, k: int, chunk: int = KNN_CHUNK) -> torch.Tensor:
-    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0): torch.cdist's
-    distance. Where cdist computes it through a matrix product (x of more than MM_ROWS rows) the k+1 are selected
-    as squares and only theirs rooted (common.speed.squared_cdist, smallest); a column view of them, as it always
-    was: the reductions over it (RunningStd) depend on its layout."""
+    """Distance from each row of x to its (k+1)-th nearest row of ref (x itself counts, at distance 0): cdist's,
+    selected as squares where cdist takes its product path (common.speed); a column view (RunningStd's rounding)."""
     few = len(x) <= speed.MM_ROWS  # cdist may then compute a chunk's distances directly, not through a product
     best = None
     for s in range(0, len(ref), chunk):
@@ -567,8 +565,7 @@ class RewardEnsemble(nn.Module):
 
     @torch.inference_mode()
     def predict(self, x: torch.Tensor) -> torch.Tensor:
-        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting (the mode is
-        set only where it changes: setting it walks every module, a cost per env step)."""
+        """r_hat(s, a): the mean of the members, in eval mode (no dropout) unless dropout_when_predicting (set once)."""
         if self.training != self.dropout_when_predicting:
             self.train(self.dropout_when_predicting)
         return self.member_rewards(x).mean(0)

@@ -119,14 +119,14 @@ def catch_stop_signals() -> list:
     which the loop checks at every step boundary; a second signal stops at once (KeyboardInterrupt), unless it comes
     within REPEAT_S of the first: that is one stop reaching the run twice (Slurm's scancel signals every process of
     a job, and a parent such as benchmarks/learning.py passes its own stop on)."""
-    stop, first = [], []
+    stop, since = [], []
 
     def on_signal(signum, frame):
-        if stop and time.monotonic() - first[0] > REPEAT_S:
-            raise KeyboardInterrupt
         if not stop:
             stop.append(signum)
-            first.append(time.monotonic())
+            since.append(time.monotonic())
+        elif time.monotonic() - since[0] > REPEAT_S:
+            raise KeyboardInterrupt
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
         signal.signal(sig, on_signal)
