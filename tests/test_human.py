@@ -312,11 +312,11 @@ def test_a_real_browser_labels_every_query_by_keys_and_clicks(tmp_path):
                 else:
                     driver.find_element(By.TAG_NAME, "body").send_keys(action)
                 given.append(query)
-                end = time.time() + 30
-                while time.time() < end and query in [
-                    q["id"] for q in run.get("/api/state")["queries"] if not q["answered"]
-                ]:
-                    time.sleep(0.1)
+                until(
+                    lambda q=query: q not in [o["id"] for o in run.get("/api/state")["queries"] if not o["answered"]],
+                    30,
+                    f"{query} answered",
+                )
         assert run.wait() == 0, "".join(run.stderr)[-3000:]
     finally:
         driver.quit()
