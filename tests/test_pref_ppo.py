@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from conftest import ROOT, argv, read_csv, run_script
-from test_resume import assert_same_run, interrupt
+from test_resume import assert_same_run, first_session_logged, interrupt
 
 sys.path.insert(0, str(ROOT))
 # scripts/mutants.py tests a broken copy of the script through CLEANPEBBLE_PPO_SCRIPT
@@ -219,10 +219,12 @@ def test_a_run_killed_twice_and_resumed_ends_as_the_uninterrupted_run(tmp_path):
     assert [(int(r["step"]), int(r["queries"])) for r in sessions] == [(6000, 5), (12000, 5)]
     train = read_csv(run_dir(tmp_path / "whole") / "train.csv")
     assert [int(r["step"]) for r in train] == [6000, 12000, 18000] and [int(r["episode"]) for r in train] == [6, 12, 18]
-    cut, once = tmp_path / "cut", run_dir(tmp_path / "cut") / "train.csv"
-    status, err = interrupt(cut, signal.SIGTERM, 4.0, once=once, cmd=command(cut))
+    # stopped by its progress, not by the clock (a fast machine ran the resumed 5k steps inside 5 s): a SIGTERM
+    # between the two sessions, then a SIGKILL of the resumed run after the second, before its end
+    cut = tmp_path / "cut"
+    status, err = interrupt(cut, signal.SIGTERM, 0.0, cmd=command(cut), until=first_session_logged(run_dir(cut)))
     assert status == 75 and "checkpoint written" in err, err[-3000:]
-    status, err = interrupt(cut, signal.SIGKILL, 5.0, once=once, cmd=command(cut))
+    status, err = interrupt(cut, signal.SIGKILL, 0.0, cmd=command(cut), until=first_session_logged(run_dir(cut), 2))
     assert status == -signal.SIGKILL and "resuming" in err, (status, err[-3000:])
     last = subprocess.run(command(cut), cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert last.returncode == 0 and "resuming" in last.stderr, last.stderr[-3000:]

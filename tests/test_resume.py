@@ -67,11 +67,11 @@ def interrupt(out, sig, after, once=None, cmd=None, until=None):
     return proc.returncode, err
 
 
-def first_session_logged(run_dir):
-    """For interrupt's `until`: the run has logged its first feedback session (sessions.csv is written from the
-    start, its header first, then a row a session)."""
-    sessions = run_dir / "sessions.csv"
-    return lambda: sessions.exists() and len(sessions.read_text().splitlines()) > 1
+def first_session_logged(run_dir, sessions: int = 1):
+    """For interrupt's `until`: the run has logged its first feedback session, or its first `sessions` of them
+    (sessions.csv is written from the start, its header first, then a row a session)."""
+    path = run_dir / "sessions.csv"
+    return lambda: path.exists() and len(path.read_text().splitlines()) > sessions
 
 
 def assert_same_run(a, b, parts=("actor", "critic", "critic_target", "reward_model")):
