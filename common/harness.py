@@ -32,6 +32,7 @@ from common.rundir import (
     KEPT_ON_RESTART,
     check_flags,
     create_run_dir,
+    lock_run_dir,
     plan_run_dir,
     run_dir_for,
     save_torch,
@@ -208,6 +209,13 @@ class Run:
         if warning:
             print(warning, file=sys.stderr)
         self.saved = None
+        try:  # held until the process ends: no second process in this run directory; then the plan, again, under it
+            self.lock = lock_run_dir(self.dir)
+            args = self.args
+            if plan_run_dir(self.dir, args.overwrite, args.resume, dataclasses.asdict(args)) != self.plan:
+                raise ValueError(f"run directory {self.dir} changed as this run started; run the command again")
+        except ValueError as err:
+            self.fail(str(err))
         if self.plan == "resume":
             try:
                 self.saved = checkpoint.load(self.dir)

@@ -1,6 +1,7 @@
 """Run directories: a pure function of the arguments, never overwritten by accident; atomic writes."""
 
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -107,6 +108,38 @@ def plan_run_dir(path: Path, overwrite: bool, resume: str, args: dict) -> str:
     if finished:
         return "finished"
     return "resume" if checkpoint.exists(path) else "restart"
+
+
+def lock_run_dir(path: Path):
+    """An exclusive lock on the run directory for the life of the process, on a hidden file beside it (`.seed3.lock`,
+    which --overwrite and a restart never delete): a second process on the same run, whose logs and checkpoints
+    would interleave with the first's, fails instead. The kernel drops the lock when its process ends, SIGKILL
+    included, so a killed run resumes as before. Returns the open lock file (keep it open), or None on a filesystem
+    without locks. Raises ValueError, naming the holder's pid, while another process holds it."""
+    check_writable(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(path.parent / f".{path.name}.lock", "a+")
+    except OSError as err:
+        raise ValueError(f"cannot create run directory {path}: {err.strerror}") from None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "unknown"
+        lock.close()
+        raise ValueError(
+            f"run directory {path} is in use by another process (pid {holder}): two runs in one directory would "
+            "corrupt it; wait for it, stop it, or pass --tag"
+        ) from None
+    except OSError:  # a filesystem without flock (some cluster mounts): run unlocked, as before
+        lock.close()
+        return None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    return lock
 
 
 KEPT_ON_RESTART = ("labels.jsonl",)  # a person's answers: a restarted run asks only the queries not answered yet

@@ -218,3 +218,26 @@ def test_sac_true_reward_resumes_exactly_too(tmp_path):
         assert strip_timing(read_csv(a / name)) == strip_timing(read_csv(b / name)), name
     wa, wb = (torch.load(d / "model_final.pt") for d in (a, b))
     assert all(torch.equal(wa["actor"][k], wb["actor"][k]) for k in wa["actor"])
+
+
+def test_a_second_process_on_a_running_run_fails_in_one_line_and_a_killed_run_frees_it(tmp_path):
+    from common.rundir import lock_run_dir
+
+    run = tmp_path.joinpath(*RUN)
+    first = subprocess.Popen(command(tmp_path), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not (run / "train.csv").exists() and first.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert first.poll() is None, first.stderr.read()[-2000:]
+        second = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=120)
+        lines = second.stderr.strip().splitlines()
+        assert second.returncode == 2 and len(lines) == 1, second.stderr
+        assert f"is in use by another process (pid {first.pid})" in lines[0], lines[0]
+        assert first.poll() is None  # the first run goes on
+    finally:
+        first.kill()
+        first.communicate(timeout=60)
+    lock = lock_run_dir(run)  # the kernel dropped the SIGKILLed run's lock: the next process takes it
+    assert lock is not None
+    lock.close()
