@@ -210,8 +210,7 @@ class Run:
             print(warning, file=sys.stderr)
         self.saved = None
         try:  # held until the process ends: no second process in this run directory; then the plan, again, under it
-            self.lock = lock_run_dir(self.dir)
-            args = self.args
+            self.lock, args = lock_run_dir(self.dir), self.args
             if plan_run_dir(self.dir, args.overwrite, args.resume, dataclasses.asdict(args)) != self.plan:
                 raise ValueError(f"run directory {self.dir} changed as this run started; run the command again")
         except ValueError as err:

@@ -116,7 +116,6 @@ def lock_run_dir(path: Path):
     would interleave with the first's, fails instead. The kernel drops the lock when its process ends, SIGKILL
     included, so a killed run resumes as before. Returns the open lock file (keep it open), or None on a filesystem
     without locks. Raises ValueError, naming the holder's pid, while another process holds it."""
-    check_writable(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         lock = open(path.parent / f".{path.name}.lock", "a+")

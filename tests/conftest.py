@@ -4,6 +4,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -97,6 +98,18 @@ def run_script(script: str, *args: str, check: bool = True) -> subprocess.Comple
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
+
+
+def until(condition, seconds: float = 30.0, what="", every: float = 0.1):
+    """condition()'s first true value, polled every `every` s; fails the test after `seconds`, saying `what` (a
+    string, or a function called then: a log's tail)."""
+    end = time.time() + seconds
+    while time.time() < end:
+        value = condition()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"not within {seconds} s: {what() if callable(what) else what}")
 
 
 def read_csv(path: Path) -> list:

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from common import cpu_kind
-from conftest import ROOT
+from conftest import ROOT, until
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import feedback_efficiency as fe  # noqa: E402
@@ -302,19 +302,17 @@ def test_quick_mode_end_to_end(tmp_path):
     grid = subprocess.Popen(
         [*killed, "--reward-update", "500", "--teacher-eps-mistake", "0.3"], cwd=ROOT, stderr=subprocess.DEVNULL
     )
-    deadline = time.time() + 60
-    while len(workers := children(grid.pid)) < 2 and time.time() < deadline:
-        time.sleep(0.2)
+    until(lambda: len(children(grid.pid)) >= 2, 60, "the grid's two workers", every=0.2)
     time.sleep(3)  # the workers import the scripts and start their cells
     workers = children(grid.pid)
     grid.send_signal(signal.SIGTERM)
     grid.wait(timeout=30)
-    deadline = time.time() + 60
-    while (alive := [w for w in workers if running(w)]) and time.time() < deadline:
-        time.sleep(0.2)
-    for w in alive:
-        os.kill(w, signal.SIGKILL)
-    assert len(workers) >= 2 and not alive, f"workers {workers}, orphaned {alive}"
+    try:
+        until(lambda: not any(running(w) for w in workers), 60, lambda: f"workers {workers} orphaned", every=0.2)
+    finally:
+        for w in filter(running, workers):
+            os.kill(w, signal.SIGKILL)
+    assert len(workers) >= 2, workers
 
 
 def test_worker_start_ties_a_worker_to_its_grid():

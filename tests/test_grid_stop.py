@@ -13,7 +13,7 @@ import pytest
 
 from common import checkpoint
 
-from conftest import ROOT
+from conftest import ROOT, until
 
 # A stand-in for a script: records its pid and every signal it gets, "checkpoints" for a moment after the first,
 # then exits as a stopped run does (75); unstopped it would run for a minute.
@@ -56,15 +56,6 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
-def wait_for(condition, timeout: float = 15.0) -> bool:
-    end = time.time() + timeout
-    while time.time() < end:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return condition()
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
 @pytest.mark.parametrize(
     "how",
@@ -76,7 +67,7 @@ def test_a_stopped_grid_tool_stops_each_run_with_exactly_one_signal(how, tmp_pat
     argv = [sys.executable, "-c", PARENT, str(child), str(record), str(tmp_path / "run.log")]
     parent = subprocess.Popen(argv, cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, text=True)
     try:
-        assert wait_for(lambda: Path(f"{record}.pid").exists()), "the run never started"
+        until(lambda: Path(f"{record}.pid").exists(), 15, "the run never started", every=0.05)
         pid = int(Path(f"{record}.pid").read_text())
         if how.startswith("kill <pid>"):
             parent.send_signal(signal.SIGTERM)
@@ -86,7 +77,7 @@ def test_a_stopped_grid_tool_stops_each_run_with_exactly_one_signal(how, tmp_pat
             os.killpg(parent.pid, signal.SIGHUP)
         else:
             parent.kill()
-        assert wait_for(lambda: not alive(pid)), f"the run goes on after {how}"
+        until(lambda: not alive(pid), 15, f"the run goes on after {how}", every=0.05)
         time.sleep(0.3)
         assert record.read_text().split() == ["SIGTERM"]  # exactly one stop, and a checkpointing one
         code = parent.wait(timeout=15)

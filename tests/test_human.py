@@ -24,7 +24,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from common.harness import load_preload
 from common.human import Labeller, LabelStore, Session, digest, export_npz
-from conftest import ROOT, SMALL, argv, read_csv, run_script
+from conftest import ROOT, SMALL, argv, read_csv, run_script, until
 from test_end_to_end import strip_timing
 
 sys.path.insert(0, str(ROOT))
@@ -262,17 +262,6 @@ PAGE = """const videos = [...document.querySelectorAll('video')].map(v => ({paus
     time: v.currentTime, width: v.videoWidth, rect: v.getBoundingClientRect().toJSON()}));
 return {videos: videos, progress: document.getElementById('progress').textContent,
     enabled: [...document.querySelectorAll('#buttons button')].map(b => !b.disabled)};"""
-
-
-def until(condition, seconds: float = 30.0, what: str = ""):
-    """condition()'s first true value, polled every 0.1 s; fails the test after `seconds`."""
-    end = time.time() + seconds
-    while time.time() < end:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"not within {seconds} s: {what}")
 
 
 def query_shown(driver, progress: str = "", played: float = 0.1):

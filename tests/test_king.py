@@ -233,7 +233,7 @@ def test_a_chain_run_logs_its_inferred_labels_and_resumes_bit_for_bit(mode, tmp_
 
     cut = tmp_path / "cut"
     between = first_session_logged(cut.joinpath(*RUN))  # the chain's labels and counts cross the resume
-    code, err = interrupt(cut, signal.SIGTERM, 0.2, cmd=[*command(cut), *flags], until=between)
+    code, err = interrupt(cut, signal.SIGTERM, 0.2, cmd=[*command(cut), *flags], ready=between)
     assert code == 75 and len(read_csv(cut.joinpath(*RUN, "sessions.csv"))) < len(sessions), err[-2000:]
     run_script(*command(cut)[1:], *flags)
     for table in ("train.csv", "eval.csv", "sessions.csv"):

@@ -14,7 +14,8 @@ import time
 import pytest
 
 from common.human import LabelStore
-from test_human import RUN, HumanRun, browser, check_screenshot, query_shown, until
+from conftest import until
+from test_human import RUN, HumanRun, browser, check_screenshot, query_shown
 
 STOPPED = "The run has stopped"
 DONE = "Labelling is done"

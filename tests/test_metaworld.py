@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from conftest import ROOT, SMALL, argv, read_csv
+from conftest import ROOT, SMALL, argv, read_csv, until
 
 if os.environ.get("CLEANPEBBLE_REQUIRE_METAWORLD") != "1":  # .ci/run sets it: there a missing install fails
     pytest.importorskip("metaworld", reason="Meta-world is not installed (requirements-metaworld.txt)")
@@ -242,7 +242,7 @@ def test_every_script_runs_a_meta_world_task_and_logs_success(script, tmp_path):
 
 @pytest.mark.slow
 def test_a_person_labels_a_meta_world_run_on_the_page_in_a_real_browser(tmp_path):
-    from test_human import FLAGS, HumanRun, browser, check_screenshot, query_shown, until
+    from test_human import FLAGS, HumanRun, browser, check_screenshot, query_shown
 
     driver = browser()
     flags = {**FLAGS, "--env": "metaworld_button-press-v3", "--num-seed-steps": "500", "--num-unsup-steps": "500"}

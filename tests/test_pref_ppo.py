@@ -222,9 +222,9 @@ def test_a_run_killed_twice_and_resumed_ends_as_the_uninterrupted_run(tmp_path):
     # stopped by its progress, not by the clock (a fast machine ran the resumed 5k steps inside 5 s): a SIGTERM
     # between the two sessions, then a SIGKILL of the resumed run after the second, before its end
     cut = tmp_path / "cut"
-    status, err = interrupt(cut, signal.SIGTERM, 0.0, cmd=command(cut), until=first_session_logged(run_dir(cut)))
+    status, err = interrupt(cut, signal.SIGTERM, 0.0, cmd=command(cut), ready=first_session_logged(run_dir(cut)))
     assert status == 75 and "checkpoint written" in err, err[-3000:]
-    status, err = interrupt(cut, signal.SIGKILL, 0.0, cmd=command(cut), until=first_session_logged(run_dir(cut), 2))
+    status, err = interrupt(cut, signal.SIGKILL, 0.0, cmd=command(cut), ready=first_session_logged(run_dir(cut), 2))
     assert status == -signal.SIGKILL and "resuming" in err, (status, err[-3000:])
     last = subprocess.run(command(cut), cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert last.returncode == 0 and "resuming" in last.stderr, last.stderr[-3000:]

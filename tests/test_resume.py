@@ -7,12 +7,13 @@ import subprocess
 import sys
 import time
 
+import pytest
 import torch
 
 import common
 from common.checkpoint import EXIT_PREEMPTED
 from common.rundir import write_json
-from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS, read_csv, run_script
+from conftest import ROOT, SAC_FLAGS, SMALL_FLAGS, read_csv, run_script, until
 from test_end_to_end import strip_timing
 
 RUN = ("walker_walk", "pebble_uniform", "feedback30", "seed7")
@@ -49,18 +50,21 @@ def stamp(path):
     return st.st_ino, st.st_mtime_ns
 
 
-def interrupt(out, sig, after, once=None, cmd=None, until=None):
-    """Starts the run (`cmd`, by default the baseline's `command`) and, once it has (re)written the file `once` (by
-    default train.csv, which a run opens, and a resumed run rewrites, just before it catches stop signals: a loaded
-    machine takes seconds to import), or once `until()` is true, waits `after` seconds and sends `sig`; returns the
-    exit status and stderr."""
+def started(out, once=None, cmd=None, ready=None) -> subprocess.Popen:
+    """Starts the run (`cmd`, by default the baseline's `command`) and returns it once it has (re)written the file
+    `once` (by default train.csv, which a run opens, and a resumed run rewrites, just before it catches stop signals:
+    a loaded machine takes seconds to import), or once `ready()` is true, or once it has ended."""
     once = once or out.joinpath(*RUN, "train.csv")
     before = stamp(once)
-    ready = until or (lambda: stamp(once) != before)
+    ready = ready or (lambda: stamp(once) != before)
     proc = subprocess.Popen(cmd or command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while not ready() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
+    until(lambda: ready() or proc.poll() is not None, 300, "the run never got going", every=0.02)
+    return proc
+
+
+def interrupt(out, sig, after, once=None, cmd=None, ready=None):
+    """`started`'s run, sent `sig` `after` seconds later; returns its exit status and stderr."""
+    proc = started(out, once, cmd, ready)
     time.sleep(after)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
@@ -195,20 +199,9 @@ def test_sac_true_reward_resumes_exactly_too(tmp_path):
     subprocess.run(
         [*cmd, "--output-dir", str(tmp_path / "a"), "--keep-checkpoints"], cwd=ROOT, check=True, capture_output=True
     )
-    proc = subprocess.Popen(
-        [*cmd, "--output-dir", str(tmp_path / "b")],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
     log = tmp_path / "b" / "walker_walk" / "sac_true_reward" / "feedback0" / "seed3" / "train.csv"
-    deadline = time.time() + 300  # the logs are opened just before the stop signals are caught (a loaded machine: long)
-    while not log.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(2)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=300) == EXIT_PREEMPTED
+    code, err = interrupt(tmp_path / "b", signal.SIGINT, 2, once=log, cmd=[*cmd, "--output-dir", str(tmp_path / "b")])
+    assert code == EXIT_PREEMPTED, err[-2000:]
     resumed = subprocess.run([*cmd, "--output-dir", str(tmp_path / "b")], cwd=ROOT, capture_output=True, text=True)
     assert resumed.returncode == 0 and "resuming" in resumed.stderr, resumed.stderr[-2000:]
     a, b = (tmp_path / x / "walker_walk" / "sac_true_reward" / "feedback0" / "seed3" for x in "ab")
@@ -224,11 +217,8 @@ def test_a_second_process_on_a_running_run_fails_in_one_line_and_a_killed_run_fr
     from common.rundir import lock_run_dir
 
     run = tmp_path.joinpath(*RUN)
-    first = subprocess.Popen(command(tmp_path), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first = started(tmp_path)
     try:
-        deadline = time.time() + 120
-        while not (run / "train.csv").exists() and first.poll() is None and time.time() < deadline:
-            time.sleep(0.05)
         assert first.poll() is None, first.stderr.read()[-2000:]
         second = subprocess.run(command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=120)
         lines = second.stderr.strip().splitlines()
@@ -241,3 +231,42 @@ def test_a_second_process_on_a_running_run_fails_in_one_line_and_a_killed_run_fr
     lock = lock_run_dir(run)  # the kernel dropped the SIGKILLed run's lock: the next process takes it
     assert lock is not None
     lock.close()
+
+
+def test_a_run_directory_that_changed_between_the_plan_and_the_lock_fails_in_one_line(tmp_path, capsys):
+    """Run plans in its constructor and locks in open(): a run that another process finished in between (DONE and
+    its config.json appear) is not resumed or overwritten on the first plan's word."""
+    import dataclasses
+
+    import tyro
+
+    import pebble_uniform as pu
+    from common.harness import Run
+
+    args = pu.resolve(tyro.cli(pu.Args, args=[*SMALL_FLAGS, "--output-dir", str(tmp_path)]))
+    run = Run(args, pu.__file__, pu.validate_selection)
+    assert run.plan == "fresh"
+    run.dir.mkdir(parents=True)
+    write_json(run.dir / "config.json", dataclasses.asdict(args))
+    (run.dir / "DONE").write_text("{}")
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        run.open(torch.device("cpu"), pu.session_schedule(args))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and "changed as this run started" in err[0], err
+    assert sorted(p.name for p in run.dir.iterdir()) == ["DONE", "config.json"]
+    run.lock.close()
+
+
+def test_a_filesystem_without_flock_runs_unlocked(tmp_path, monkeypatch):
+    """Some cluster mounts refuse flock (ENOLCK): the run goes on unlocked rather than failing to start."""
+    import errno
+
+    from common import rundir
+
+    def refused(*_):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(rundir.fcntl, "flock", refused)
+    assert rundir.lock_run_dir(tmp_path / "seed1") is None
+    assert (tmp_path / ".seed1.lock").exists() and not (tmp_path / "seed1").exists()

@@ -36,8 +36,8 @@ def run_dir(script: str, out):
 def stopped_after_the_first_session(script: str, out) -> tuple:
     """test_resume.interrupt for a rival: a SIGTERM once the first session has written sessions.csv (step 1500),
     so the checkpoint holds the rival's state after a session and the resumed run makes the second one."""
-    until = first_session_logged(run_dir(script, out))
-    return interrupt(out, signal.SIGTERM, 0.2, cmd=command(script, out), until=until)
+    ready = first_session_logged(run_dir(script, out))
+    return interrupt(out, signal.SIGTERM, 0.2, cmd=command(script, out), ready=ready)
 
 
 def ask_call(script: str) -> str:
@@ -94,8 +94,8 @@ def test_rime_stopped_in_its_warm_start_ends_as_the_uninterrupted_run(tmp_path, 
     script = "pebble_rime.py"
     whole = uninterrupted(script)
     train = run_dir(script, tmp_path / "cut") / "train.csv"
-    until = lambda: train.exists() and len(train.read_text().splitlines()) > 1  # noqa: E731
-    status, err = interrupt(tmp_path / "cut", signal.SIGTERM, 0.2, cmd=command(script, tmp_path / "cut"), until=until)
+    ready = lambda: train.exists() and len(train.read_text().splitlines()) > 1  # noqa: E731
+    status, err = interrupt(tmp_path / "cut", signal.SIGTERM, 0.2, cmd=command(script, tmp_path / "cut"), ready=ready)
     assert status == 75 and "checkpoint written" in err, err[-3000:]
     assert not (run_dir(script, tmp_path / "cut") / "sessions.csv").read_text().splitlines()[1:]  # before session 1
     last = subprocess.run(command(script, tmp_path / "cut"), cwd=ROOT, capture_output=True, text=True, timeout=600)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, SMALL, SMALL_FLAGS, argv, read_csv, run_script
+from conftest import ROOT, SMALL, SMALL_FLAGS, argv, read_csv, run_script, until
 from test_resume import assert_same_run
 
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -122,12 +122,13 @@ def slurm(tmp_path):
     subprocess.run(["slurmctld", "-i"], env=env, check=True)
     subprocess.run(["slurmd"], env=env, check=True)
     try:
-        for _ in range(60):
-            if "idle" in subprocess.run(["sinfo", "-h", "-o", "%T"], env=env, capture_output=True, text=True).stdout:
-                break
-            time.sleep(0.5)
-        else:
-            pytest.fail("the test Slurm node never became idle:\n" + (d / "slurmctld.log").read_text()[-2000:])
+        sinfo = ["sinfo", "-h", "-o", "%T"]
+        until(
+            lambda: "idle" in subprocess.run(sinfo, env=env, capture_output=True, text=True).stdout,
+            30,
+            lambda: "the test Slurm node never became idle:\n" + (d / "slurmctld.log").read_text()[-2000:],
+            every=0.5,
+        )
         yield env
     finally:
         subprocess.run(["scancel", "-u", "root"], env=env, capture_output=True)
@@ -160,9 +161,7 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
     ).stdout.strip()
     first = out / "walker_walk" / "pebble_uniform" / "feedback30" / "seed7"
     deadline = time.time() + 480
-    while not (first / "checkpoint.pt").exists():  # task 0 is running and has checkpointed: pre-empt it
-        assert time.time() < deadline, "task 0 never checkpointed"
-        time.sleep(0.5)
+    until((first / "checkpoint.pt").exists, 480, "task 0 never checkpointed", every=0.5)  # running: pre-empt it
     # what Slurm does at --signal=B:USR1@T: the signal goes to the batch shell, which passes it to its runs
     subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_0"], env=slurm, check=True)
     requeued = False
@@ -196,10 +195,9 @@ def test_a_packed_task_runs_its_cells_side_by_side_and_requeues_them_together(tm
     env = dict(ENV, PATH=f"{bin_dir}:{ENV['PATH']}", SLURM_ARRAY_TASK_ID="0", SLURM_ARRAY_JOB_ID="41")
     runs = [out / "walker_walk" / "pebble_uniform" / "feedback30" / f"seed{s}" for s in (7, 8)]
     task = subprocess.Popen(["bash", str(script)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.time() + 300
-    while not all((r / "checkpoint.pt").exists() for r in runs):
-        assert time.time() < deadline and task.poll() is None, "the packed runs never checkpointed"
-        time.sleep(0.5)
+    ready = lambda: all((r / "checkpoint.pt").exists() for r in runs) or task.poll() is not None  # noqa: E731
+    until(ready, 300, "the packed runs never checkpointed", every=0.5)
+    assert task.poll() is None, task.communicate()[0][-3000:]
     task.send_signal(signal.SIGUSR1)
     log = task.communicate(timeout=300)[0]
     assert task.returncode == sweep.EXIT_PREEMPTED, log[-3000:]
