@@ -169,13 +169,17 @@ class Run:
             validate(args, self.env.episode_length)
             validate_own(args)
             self.dir = run_dir_for(args.output_dir, args.env, self.variant, self.feedback, args.seed)
-            self.plan = plan_run_dir(self.dir, args.overwrite, args.resume, dataclasses.asdict(args))
+            self.plan = self.planned()
         except ValueError as err:
             self.fail(str(err))
         self.finished = self.plan == "finished"
         if self.finished:
             print(f"{self.dir} holds a finished run (DONE); nothing to do (--overwrite runs it again)", file=sys.stderr)
             self.summary = json.loads((self.dir / DONE).read_text())
+
+    def planned(self) -> str:
+        """What the run directory calls for now (rundir.plan_run_dir): planned once unlocked, again under the lock."""
+        return plan_run_dir(self.dir, self.args.overwrite, self.args.resume, dataclasses.asdict(self.args))
 
     def fail(self, message: str) -> None:
         fail(self.script, message)
@@ -210,8 +214,8 @@ class Run:
             print(warning, file=sys.stderr)
         self.saved = None
         try:  # held until the process ends: no second process in this run directory; then the plan, again, under it
-            self.lock, args = lock_run_dir(self.dir), self.args
-            if plan_run_dir(self.dir, args.overwrite, args.resume, dataclasses.asdict(args)) != self.plan:
+            self.lock = lock_run_dir(self.dir)
+            if self.planned() != self.plan:
                 raise ValueError(f"run directory {self.dir} changed as this run started; run the command again")
         except ValueError as err:
             self.fail(str(err))
