@@ -555,6 +555,13 @@ CLAIMS = {
 }
 
 
+def baseline(name: str) -> str:
+    """The arm a row is set against (P(> uniform), the other arms' table): uniform under the same teacher, so that a
+    noisy-teacher arm (disagreement_mistake0.3) meets uniform_mistake0.3, not the oracle's uniform."""
+    teacher = name.partition("_mistake")[2]
+    return f"uniform_mistake{teacher}" if teacher else "uniform"
+
+
 def summary(
     env, table: dict, random_returns: list, runs: list, missing: list, end: int, invocation: str, preset="small"
 ):
@@ -577,7 +584,8 @@ def summary(
         "| held-out accuracy | held-out Spearman | last-session Pearson |",
         "|---" * 10 + "|",
     ]
-    base = table.get("uniform")
+    if any(baseline(name) != "uniform" for name in table):
+        lines[2] += " A noisy-teacher arm is set against uniform under the same teacher (uniform_mistake{eps})."
     held = scored_pools(table)
     main = main_pool(held)
 
@@ -590,9 +598,10 @@ def summary(
         return ci(values, digits=digits) + (f" ({kept} of {counted(scored, 'seed')})" if kept < scored else "")
 
     for name, t in table.items():
+        base = table.get(baseline(name)) if baseline(name) != name else None
         poi = [
             "{:.2f} [{:.2f}, {:.2f}]".format(*probability_of_improvement(getattr(t, f), getattr(base, f)))
-            if base is not None and name != "uniform"
+            if base is not None
             else "-"
             for f in ("final", "auc")
         ]
@@ -614,11 +623,13 @@ def summary(
         return f"| {first} | " + " | ".join(cells) + " |"
 
     lines += [row(claim, table[a], table[b]) for claim, (a, b) in CLAIMS.items() if a in table and b in table]
-    others = [name for name in table if name != "uniform" and name not in {a for a, _ in CLAIMS.values()}]
-    if base is not None and others:  # the rivals, disagreement and SAC on the true reward, on the claims' terms
-        lines += ["", "The other arms against uniform, paired by seed (arm minus uniform, as above):", ""]
+    claimed = {a for a, _ in CLAIMS.values()}
+    others = [n for n in table if baseline(n) != n and baseline(n) in table and n not in claimed]
+    if others:  # the rivals, disagreement and SAC on the true reward, on the claims' terms
+        against = "uniform" + (" under the same teacher" if any(baseline(n) != "uniform" for n in others) else "")
+        lines += ["", f"The other arms against {against}, paired by seed (arm minus {against}, as above):", ""]
         lines += ["| arm | final return | AUC | held-out accuracy |", "|---|---|---|---|"]
-        lines += [row(name, table[name], base) for name in others]
+        lines += [row(name, table[name], table[baseline(name)]) for name in others]
     learned = [(a, f) for t in table.values() for a, f in zip(on_main(t, "accuracy"), t.final)]
     learned = np.array([p for p in learned if not np.isnan(p[0])])
     if len(learned) > 2:

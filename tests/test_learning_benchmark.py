@@ -87,6 +87,15 @@ def planned_run(argv, command):
     return next(r for r in learning.planned(parse(*argv)) if r.command == command)
 
 
+def first_rows(summary: str) -> dict:
+    """Each arm's first table row in a summary (its statistics table's), split into cells."""
+    rows = {}
+    for line in summary.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split(" | ")[0].strip("| "), line.split(" | "))
+    return rows
+
+
 FINALS = {  # arm: final return of seeds 1-4
     "sac_true_reward": [800, 900, 700, 850],
     "uniform": [200, 300, 250, 100],
@@ -114,10 +123,7 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     assert np.allclose(u.auc, [(50 + 300 + (100 + f) / 2) / 5 for f in FINALS["uniform"]])  # trapezoids: 10k / 50k
     assert np.isnan(table["sac_true_reward"].accuracy).all() and np.allclose(m.accuracy, 0.7 + m.final / 10000)
     text = learning.summary("walker_walk", table, [30.0, 34.0], runs, [], 60000, "python benchmarks/learning.py")
-    rows = {}  # each arm's first row: the statistics table
-    for line in text.splitlines():
-        if line.startswith("| "):
-            rows.setdefault(line.split(" | ")[0].strip("| "), line.split(" | "))
+    rows = first_rows(text)
     iqm = scipy.stats.trim_mean(FINALS["uniform"], 0.25)
     assert rows["uniform"][2].startswith(f"{iqm:.0f} [") and rows["uniform"][3].startswith("212 [")
     poi = np.mean([(a > b) + 0.5 * (a == b) for a in FINALS["minmax_kmeans"] for b in FINALS["uniform"]])
@@ -140,6 +146,25 @@ def test_the_summary_is_rliables_statistics_and_the_claims_paired_by_seed(tmp_pa
     assert rows["sac_true_reward"][7] == "n/a" and f"over the {n} PEBBLE runs scored on the pool a1b2:" in text
     assert f"from the pool a1b2 ({n} runs), unrecorded ({n} runs): the pools differ, so held-out scores" in text
     assert "| uniform | 2 | 30.0 | 33 |" in text and "10.0 core-hours" in text and "20 finished runs" in text
+
+
+def test_a_noisy_teacher_arm_is_set_against_uniform_under_the_same_teacher(tmp_path):
+    finals = {"uniform": [900, 900, 900], "uniform_mistake0.3": [100, 200, 300],
+              "disagreement_mistake0.3": [150, 150, 400], "rime_mistake0.3": [200, 100, 500]}  # fmt: skip
+    opts = parse("--output-dir", str(tmp_path), "--env", "walker_walk", "--arms", *finals, "--seeds", "1", "2", "3")
+    runs = learning.planned(opts)
+    for r in runs:
+        fake_run(r.run_dir, [0, 100, 100, 100, 100, finals[r.name][r.cell.seed - 1]], 0.3)
+    text = learning.summary("walker_walk", learning.scores(runs, 60000, {}), [30.0], runs, [], 60000, "python")
+    rows = first_rows(text)
+    poi = np.mean([(a > b) + 0.5 * (a == b) for a in finals["disagreement_mistake0.3"] for b in [100, 200, 300]])
+    assert rows["uniform_mistake0.3"][5] == "-" and rows["disagreement_mistake0.3"][5].startswith(f"{poi:.2f} [")
+    assert "set against uniform under the same teacher (uniform_mistake{eps})" in text
+    others = text.split("The other arms against uniform under the same teacher")[1].split("\n\n")[1].splitlines()
+    assert others[2].startswith("| disagreement_mistake0.3 | +33 [") and len(others) == 3  # +50, -50, +100
+    claim_e = next(line for line in text.splitlines() if line.startswith("| (e)"))
+    assert claim_e.startswith("| (e) RIME beats uniform under the mistake teacher at eps 0.3 | +67 [")  # +100 -100 +200
+    assert "| (f) RIME beats disagreement under the mistake teacher at eps 0.3 | +33 [" in text
 
 
 def test_a_meta_world_run_is_scored_by_its_success_rate(tmp_path):
