@@ -8,7 +8,6 @@ import math
 import os
 import signal
 import sys
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -18,7 +17,7 @@ from common import feedback
 from common.harness import Progress
 from common.human import LabelStore
 from common.teacher import EQUAL
-from conftest import ROOT, read_csv, run_script
+from conftest import ROOT, read_csv, run_script, until
 
 sys.path.insert(0, str(ROOT))
 # CLEANPEBBLE_KING_SCRIPT=path/to/mutant.py: scripts/mutants.py checks that breaks of the chain fail these tests
@@ -243,13 +242,13 @@ def test_a_chain_run_logs_its_inferred_labels_and_resumes_bit_for_bit(mode, tmp_
 def answer_chain(person, session: int, answers) -> list:
     """A person's answers to a king session: each query opens once the one before is answered."""
     ids = []
-    for answer in answers:
-        end = time.time() + 300
+
+    def fresh():  # the open query not yet answered (its id, never empty), else None
         query = person.next_open(session)
-        while query is None or query in ids:
-            assert time.time() < end, "".join(person.stderr)[-2000:]
-            time.sleep(0.2)
-            query = person.next_open(session)
+        return None if query in ids else query
+
+    for answer in answers:
+        query = until(fresh, 300, lambda: "".join(person.stderr)[-2000:], every=0.2)
         assert person.post(query, answer) == 200
         ids.append(query)
     return ids
