@@ -73,11 +73,15 @@ ARMS = {
 # Teachers who make mistakes (RIME's setting, eps 0.3, and a milder one): uniform, disagreement and RIME under each,
 # e.g. --arms uniform_mistake0.3 disagreement_mistake0.3 rime_mistake0.3 (docs/rivals.md)
 MISTAKES = (0.3, 0.1)
+# The arm a report sets each arm against (P(> uniform), the other arms' table): uniform, or uniform under the same
+# teacher for a noisy-teacher arm (disagreement_mistake0.3 meets uniform_mistake0.3, not the oracle's uniform)
+BASELINE = {}
 for _eps in MISTAKES:
     for _variant in ("uniform", "disagreement", "rime"):
         ARMS[f"{_variant}_mistake{_eps}"] = Arm(
             _variant, ("--teacher-eps-mistake", str(_eps), "--tag", f"mistake{_eps}")
         )
+        BASELINE[f"{_variant}_mistake{_eps}"] = f"uniform_mistake{_eps}"
 # The default grid: per task, its arms and seeds (docs/learning.md). Seed by seed, the tasks interleaved.
 GRID = {
     "walker_walk": (
@@ -556,10 +560,8 @@ CLAIMS = {
 
 
 def baseline(name: str) -> str:
-    """The arm a row is set against (P(> uniform), the other arms' table): uniform under the same teacher, so that a
-    noisy-teacher arm (disagreement_mistake0.3) meets uniform_mistake0.3, not the oracle's uniform."""
-    teacher = name.partition("_mistake")[2]
-    return f"uniform_mistake{teacher}" if teacher else "uniform"
+    """The arm `name` is set against (BASELINE)."""
+    return BASELINE.get(name, "uniform")
 
 
 def summary(
