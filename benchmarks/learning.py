@@ -82,6 +82,14 @@ for _eps in MISTAKES:
             _variant, ("--teacher-eps-mistake", str(_eps), "--tag", f"mistake{_eps}")
         )
         BASELINE[f"{_variant}_mistake{_eps}"] = f"uniform_mistake{_eps}"
+# RIME's ablation where its gain reproduces (eps 0.1, docs/rivals.md): without its label filter (every pair trained on,
+# none flipped), or without its warm start; --arms rime_mistake0.1 rime_mistake0.1_nofilter rime_mistake0.1_nowarm
+ABLATIONS = {"nofilter": ("--no-trust", "--no-flipping"), "nowarm": ("--warm-start-steps", "0")}
+for _what, _flags in ABLATIONS.items():
+    ARMS[f"rime_mistake0.1_{_what}"] = Arm(
+        "rime", (*ARMS["rime_mistake0.1"].extra[:2], *_flags, "--tag", f"mistake0.1_{_what}")
+    )
+    BASELINE[f"rime_mistake0.1_{_what}"] = "uniform_mistake0.1"
 # The default grid: per task, its arms and seeds (docs/learning.md). Seed by seed, the tasks interleaved.
 GRID = {
     "walker_walk": (
@@ -556,6 +564,9 @@ CLAIMS = {
         for letters, eps in zip(("ef", "gh"), MISTAKES)
         for letter, other in zip(letters, ("uniform", "disagreement"))
     },
+    # its ablation: what RIME's gain at eps 0.1 loses without each part (ABLATIONS)
+    "(i) RIME beats itself without its label filter, at eps 0.1": ("rime_mistake0.1", "rime_mistake0.1_nofilter"),
+    "(j) RIME beats itself without its warm start, at eps 0.1": ("rime_mistake0.1", "rime_mistake0.1_nowarm"),
 }
 
 
@@ -619,9 +630,9 @@ def summary(
     claims = [row(claim, table[a], table[b]) for claim, (a, b) in CLAIMS.items() if a in table and b in table]
     lines += [
         "",
-        "The claims where both arms ran: the dissertation's (a, b), its proposal king-of-the-hill (c), SeqRank's (d) "
-        "and RIME's under a noisy teacher (e-h), paired by seed (first arm minus second, mean [95% CI], seeds where "
-        "higher)" + (":" if claims else ": none here."),
+        "The claims where both arms ran: the dissertation's (a, b), its proposal king-of-the-hill (c), SeqRank's (d), "
+        "RIME's under a noisy teacher (e-h) and RIME's ablation (i, j), paired by seed (first arm minus second, mean "
+        "[95% CI], seeds where higher)" + (":" if claims else ": none here."),
     ]
     if claims:
         lines += ["", "| claim | final return | AUC | held-out accuracy |", "|---|---|---|---|", *claims]

@@ -1,5 +1,6 @@
 """benchmarks/learning.py: its plan of runs, resuming, and the table it writes (on hand-made run directories)."""
 
+import importlib
 import json
 import re
 import shlex
@@ -9,6 +10,7 @@ import numpy as np
 import scipy.stats
 
 import pytest
+import tyro
 
 import common
 from conftest import ROOT
@@ -170,6 +172,41 @@ def test_a_noisy_teacher_arm_is_set_against_uniform_under_the_same_teacher(tmp_p
     del table["rime_mistake0.3"]  # the arms of no claim left: the claims' sentence says so, with no empty table
     text = learning.summary("walker_walk", table, [30.0], runs, [], 60000, "python")
     assert "seeds where higher): none here.\n\nThe other arms" in text and "| claim |" not in text
+
+
+def test_rimes_ablation_arms_run_apart_from_rime_and_are_claims_against_it(tmp_path):
+    finals = {"uniform_mistake0.1": [100, 200, 300], "rime_mistake0.1": [400, 300, 500],
+              "rime_mistake0.1_nofilter": [350, 350, 400], "rime_mistake0.1_nowarm": [100, 250, 200]}  # fmt: skip
+    opts = parse("--output-dir", str(tmp_path), "--env", "walker_walk", "--arms", *finals, "--seeds", "1", "2", "3")
+    runs = learning.planned(opts)
+    rime = {r.name: r for r in runs if r.cell.seed == 1}
+    assert len({r.run_dir for r in rime.values()}) == 4  # no ablation run is taken for RIME's own, finished one
+    for name, flags in (("rime_mistake0.1_nofilter", ["--no-trust", "--no-flipping"]), ("rime_mistake0.1_nowarm",
+                        ["--warm-start-steps", "0"])):  # fmt: skip
+        command = rime[name].command
+        assert command[command.index("--teacher-eps-mistake") + 1] == "0.1" and set(flags) <= set(command)
+        assert not set(flags) & set(rime["rime_mistake0.1"].command)
+    for r in runs:
+        fake_run(r.run_dir, [0, 100, 100, 100, 100, finals[r.name][r.cell.seed - 1]], 0.3)
+    text = learning.summary("walker_walk", learning.scores(runs, 60000, {}), [30.0], runs, [], 60000, "python")
+    assert "| (i) RIME beats itself without its label filter, at eps 0.1 | +33 [" in text  # +50 -50 +100
+    assert "| (j) RIME beats itself without its warm start, at eps 0.1 | +217 [" in text  # +300 +50 +300
+    others = text.split("The other arms against uniform under the same teacher")[1].split("\n\n")[1].splitlines()
+    assert [line.split(" | ")[0] for line in others[2:]] == ["| rime_mistake0.1_nofilter", "| rime_mistake0.1_nowarm"]
+
+
+@pytest.mark.parametrize("name", sorted(learning.ARMS))
+def test_every_named_arms_command_is_one_its_script_takes_with_the_arms_flags_set(name):
+    """A flag the variant's Args lacks, or a value it cannot hold, would fail only when the grid starts the run."""
+    run = learning.planned(parse("--env", "walker_walk", "--arms", name, "--seeds", "1"))[0]
+    args = common.config.resolve(tyro.cli(importlib.import_module(run.command[1][:-3]).Args, args=run.command[2:]))
+    extra = list(learning.ARMS[name].extra)
+    while extra:
+        flag = extra.pop(0)[2:]
+        if flag.startswith("no-") and not hasattr(args, flag.replace("-", "_")):
+            assert getattr(args, flag[3:].replace("-", "_")) is False, flag
+        else:
+            assert str(getattr(args, flag.replace("-", "_"))) == extra.pop(0), flag
 
 
 def test_a_meta_world_run_is_scored_by_its_success_rate(tmp_path):
