@@ -87,7 +87,7 @@ for _eps in MISTAKES:
 ABLATIONS = {"nofilter": ("--no-trust", "--no-flipping"), "nowarm": ("--warm-start-steps", "0")}
 for _what, _flags in ABLATIONS.items():
     ARMS[f"rime_mistake0.1_{_what}"] = Arm(
-        "rime", (*ARMS["rime_mistake0.1"].extra[:2], *_flags, "--tag", f"mistake0.1_{_what}")
+        "rime", ("--teacher-eps-mistake", "0.1", *_flags, "--tag", f"mistake0.1_{_what}")
     )
     BASELINE[f"rime_mistake0.1_{_what}"] = "uniform_mistake0.1"
 # The default grid: per task, its arms and seeds (docs/learning.md). Seed by seed, the tasks interleaved.
