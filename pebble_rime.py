@@ -140,7 +140,10 @@ class Args(FeedbackArgs):
     """train on the trusted pairs only (with the flipped ones); --no-trust: on every pair (reward_model_RIME.py:53)"""
     flipping: bool = True
     """flip the labels of the pairs above the flipping threshold; --no-flipping: RIME without it"""
-    extra_columns = dict(train=("reward_warm_start_loss",), sessions=("trusted", "flipped", "trust_threshold"))
+    extra_columns = dict(
+        train=("reward_warm_start_loss",),
+        sessions=("trusted", "flipped", "trust_threshold", "wrong", "wrong_trusted", "wrong_flipped"),
+    )
     # ============================== VARIANT ARGS: end ================================
 
 
@@ -594,14 +597,25 @@ class RimePreferences(PreferenceBuffer):
     losses (utils.py:195-224, RunningMeanStd(mode='fixed', lr=0.1): the maximum and the mean move a tenth of the way
     to the batch's, the variance pools every batch; they start at 0, 0 and 1, count 0), the reward epochs trained so
     far (the clock of beta_t and of the warm-up: reward_model_RIME.py:174, 181), and the least and largest k-NN
-    distances of SAC's pre-training batches (sac_RIME.py:47, 188-191)."""
+    distances of SAC's pre-training batches (sac_RIME.py:47, 188-191). Not RIME's, to measure its discriminator:
+    which stored labels are wrong (`wrong`, Witness's), known while every label so far came from the simulated
+    teacher one pair at a time (`witnessed`)."""
 
     STATE = PreferenceBuffer.STATE + ("loss_max", "loss_mean", "loss_var", "loss_count", "epochs", "entropy_range")
+    STATE += ("witnessed",)
+    ROWS = PreferenceBuffer.ROWS + ("wrong",)
 
     def __init__(self, capacity: int, segment: int, in_dim: int, device: torch.device):
         super().__init__(capacity, segment, in_dim, device)
         self.loss_max, self.loss_mean, self.loss_var, self.loss_count, self.epochs = 0.0, 0.0, 1.0, 0, 0
         self.entropy_range = torch.tensor([math.inf, -math.inf], device=device)
+        self.wrong, self.witnessed = np.zeros(capacity, dtype=bool), True
+
+    def add(self, sa1: np.ndarray, sa2: np.ndarray, labels: np.ndarray, wrong=None) -> None:
+        """Stores the labelled pairs; `wrong`: which of their labels are wrong (None: not known)."""
+        self.wrong[self.size : self.size + len(labels)] = False if wrong is None else wrong
+        self.witnessed &= wrong is not None
+        super().add(sa1, sa2, labels)
 
     def track(self, losses: np.ndarray) -> None:
         """Folds in one epoch's trusted losses (none: no change, where RIME's np.max raises)."""
@@ -681,6 +695,34 @@ def discriminate(losses: np.ndarray, p1: np.ndarray, labels: np.ndarray, prefs, 
     return np.flatnonzero(losses < threshold), flipped, threshold
 
 
+class Witness:
+    """The simulated teacher as RIME's session asks it (not RIME's: to count what its discriminator does with the
+    teacher's mistakes): it answers as the teacher does and keeps, for its last call's labels, which of them are
+    wrong, those that differ from the deterministic teacher's (the order of the true discounted returns, "equal"
+    alike). With --teacher-eps-mistake they are its mistakes; with --teacher-beta, its irrational answers too."""
+
+    def __init__(self, teacher: Teacher):
+        self.teacher, self.wrong = teacher, None
+
+    def __getattr__(self, name: str):  # the rest is the teacher's: its thresholds, its flags
+        return getattr(self.teacher, name)
+
+    def label(self, r1: np.ndarray, r2: np.ndarray, rng) -> tuple:
+        kept, labels = self.teacher.label(r1, r2, rng)
+        exact = Teacher(gamma=self.teacher.gamma, thres_equal=self.teacher.thres_equal)  # its own draws: not the run's
+        self.wrong = labels != exact.label(r1[kept], r2[kept], np.random.default_rng(0))[1]
+        return kept, labels
+
+
+def discriminated_mistakes(trusted: np.ndarray, flipped: np.ndarray, prefs: RimePreferences) -> dict:
+    """How many stored labels are wrong, and how many of those the discriminator trusts and flips (NaN where a label
+    came from elsewhere than the witnessed teacher)."""
+    if not prefs.witnessed:
+        return dict(wrong=math.nan, wrong_trusted=math.nan, wrong_flipped=math.nan)
+    wrong = prefs.wrong[: prefs.size]
+    return dict(wrong=wrong.sum(), wrong_trusted=wrong[trusted].sum(), wrong_flipped=wrong[flipped].sum())
+
+
 def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng) -> tuple:
     """RIME's session (train_RIME.py:171-185, reward_model_RIME.py:53-181): up to reward_update epochs, each on the
     pairs trusted at that epoch and those whose label it flips (flipped for that epoch only), at the warmed-up rate
@@ -701,6 +743,7 @@ def train_reward(model: RewardEnsemble, prefs: PreferenceBuffer, args: Args, rng
         prefs.label[at] = 1 - prefs.label[at]
         prefs.epochs, epochs = prefs.epochs + 1, epochs + 1
         counts = dict(trusted=len(trusted), flipped=len(flipped), trust_threshold=threshold)
+        counts.update(discriminated_mistakes(trusted, flipped, prefs))
         if acc > RIME_STOP_ACCURACY and epochs > args.least_reward_update + 1:
             break
     return acc, epochs, counts
@@ -717,8 +760,9 @@ def feedback_session(progress, n: int, pool, reward_model, prefs, teacher, label
     t0 = time.time()
     queries = sample_uniform(pool, n, args, rng) if first else select_queries(pool, reward_model, prefs, n, args, rng)
     t1 = time.time()
+    teacher = Witness(teacher) if args.feedback_mode == "pairs" else teacher  # a chain's answers are not its labels
     sa1, sa2, labels, inferred = ask(queries, queries, pool, progress, teacher, labeller, args, rng)
-    prefs.add(sa1, sa2, labels)
+    prefs.add(sa1, sa2, labels, getattr(teacher, "wrong", None))
     progress.total_feedback += n
     progress.labeled_feedback += len(labels) - inferred  # answers that gave a label
     progress.sessions += 1

@@ -363,6 +363,27 @@ RIVAL_MUTANTS = {
         'sac["critic_entropy_min"]',
         "test_rime_warm_start_fits",
     ),
+    "rime_witness_of_the_noisy_teacher": (
+        "RIME's wrong labels judged against the noisy teacher itself, not the exact one",
+        "pebble_rime.py",
+        "self.wrong = labels != exact.label(",
+        "self.wrong = labels != self.teacher.label(",
+        "test_rimes_witness",
+    ),
+    "rime_witness_draws_from_the_run": (
+        "RIME's witness draws its exact labels from the run's generator",
+        "pebble_rime.py",
+        "exact.label(r1[kept], r2[kept], np.random.default_rng(0))",
+        "exact.label(r1[kept], r2[kept], rng)",
+        "test_rimes_witness",
+    ),
+    "rime_wrong_not_checkpointed": (
+        "RIME's wrong-label marks left out of the checkpoint",
+        "pebble_rime.py",
+        'ROWS = PreferenceBuffer.ROWS + ("wrong",)',
+        "ROWS = PreferenceBuffer.ROWS",
+        "test_rime_counts",
+    ),
 }
 
 # king-of-the-hill's budget accounting (the shared code of every script, tested on pebble_uniform.py): name: (what the

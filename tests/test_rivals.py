@@ -311,12 +311,12 @@ def test_surf_defaults_are_its_readme_and_config():
 
 
 # -------- RIME ------------------------------------------------------------------------------------------------------
-def rime_prefs(labels, segment: int = 8, seed: int = 0):
-    """RIME's buffer holding len(labels) random pairs with those labels."""
+def rime_prefs(labels, segment: int = 8, seed: int = 0, wrong=None):
+    """RIME's buffer holding len(labels) random pairs with those labels (`wrong`: which are wrong, None: unknown)."""
     n, rng = len(labels), np.random.default_rng(seed)
     prefs = rime.RimePreferences(n, segment, OBS + ACT, CPU)
     sa, sb = (rng.normal(size=(n, segment, OBS + ACT)).astype(np.float32) for _ in range(2))
-    prefs.add(sa, sb, np.array(labels))
+    prefs.add(sa, sb, np.array(labels), wrong)
     return prefs
 
 
@@ -407,7 +407,7 @@ def recorded_epochs(monkeypatch, accuracy: float) -> list:
 
 
 def test_rime_trains_each_epoch_on_the_trusted_and_the_flipped_pairs_with_flipped_labels(monkeypatch):
-    args, prefs = args_of(rime), rime_prefs([0, 1, 0, 1, 0])
+    args, prefs = args_of(rime), rime_prefs([0, 1, 0, 1, 0], wrong=np.array([True, False, True, False, True]))
     model = rime.RewardEnsemble(OBS + ACT, args, CPU)
     losses = np.array([0.1, 0.2, 8.0, 9.0, 3.0])
     monkeypatch.setattr(rime, "pair_losses", lambda model, prefs: (losses, np.full(5, 0.5)))
@@ -417,7 +417,8 @@ def test_rime_trains_each_epoch_on_the_trusted_and_the_flipped_pairs_with_flippe
     assert seen[0][:2] == ([0, 1, 2, 3, 4, 2, 3], [0, 1, 1, 0, 0, 1, 0])
     # epoch 2: max 0.9 and var 14.3 (the five losses'): -ln 0.9 + 0.5 * 0.9 + beta var capped at 3; 8, 9 not trusted
     threshold = -math.log(0.9) + 0.5 * 0.9 + 3.0
-    assert counts == dict(trusted=3, flipped=2, trust_threshold=pytest.approx(threshold))
+    assert counts == dict(trusted=3, flipped=2, trust_threshold=pytest.approx(threshold), wrong=3, wrong_trusted=2,
+                          wrong_flipped=1)  # fmt: skip  # trusted 0, 1, 4 and flipped 2, 3 of the wrong 0, 2, 4
     assert seen[1][:2] == ([0, 1, 4, 2, 3], [0, 1, 0, 1, 0])
     assert prefs.label[:5].tolist() == [0, 1, 0, 1, 0]  # the flips last one epoch
     assert prefs.loss_max == pytest.approx(0.9 + 0.1 * (3.0 - 0.9))  # epoch 2's trusted maximum: 3
@@ -431,6 +432,40 @@ def test_rime_trains_each_epoch_on_the_trusted_and_the_flipped_pairs_with_flippe
             model, prefs, dataclasses.replace(args, trust=trust, flipping=flipping, reward_update=1), None
         )
         assert seen[0][:2] == (rows, labels)
+
+
+def test_rimes_witness_answers_as_the_teacher_and_marks_the_labels_the_exact_teacher_gives_otherwise():
+    rng = np.random.default_rng(3)
+    r1, r2 = rng.normal(size=(400, 10)), rng.normal(size=(400, 10))
+    r2[:80] = r1[:80] + 1e-3  # "equal" under the threshold below: never wrong, whatever the mistake draw says
+    teacher = rime.Teacher(gamma=0.9, eps_mistake=0.3, eps_skip=0.2, eps_equal=0.1)
+    teacher.set_thresholds(1.0, True, True)
+    witness, run_rng, bare_rng = rime.Witness(teacher), np.random.default_rng(7), np.random.default_rng(7)
+    kept, labels = witness.label(r1, r2, run_rng)
+    assert all(np.array_equal(a, b) for a, b in zip((kept, labels), teacher.label(r1, r2, bare_rng)))
+    assert run_rng.random() == bare_rng.random()  # the run's draws are the teacher's alone
+    g = 0.9 ** np.arange(9, -1, -1)
+    g1, g2 = r1[kept] @ g, r2[kept] @ g
+    equal = np.abs(r1[kept].sum(1) - r2[kept].sum(1)) < 0.1
+    assert equal.sum() > 20 and 0 < len(kept) < 400  # some skipped
+    assert np.array_equal(witness.wrong, ~equal & (labels != (g1 < g2)))
+    assert 0.2 < witness.wrong[~equal].mean() < 0.4  # the teacher's eps 0.3
+
+
+def test_rime_counts_its_wrong_labels_only_while_every_label_was_witnessed():
+    prefs = rime_prefs([0, 1, 0], wrong=np.array([True, False, True]))
+    state = prefs.state_dict()
+    assert rime.discriminated_mistakes(np.array([0, 1]), np.array([2]), prefs) == dict(
+        wrong=2, wrong_trusted=1, wrong_flipped=1
+    )
+    resumed = rime.RimePreferences(3, 8, OBS + ACT, CPU)
+    resumed.load_state_dict(state)
+    assert resumed.wrong.tolist() == [True, False, True] and resumed.witnessed
+    prefs = rime.RimePreferences(4, 8, OBS + ACT, CPU)
+    sa = np.zeros((2, 8, OBS + ACT), np.float32)
+    prefs.add(sa, sa, np.array([0, 1]), np.array([True, False]))
+    prefs.add(sa, sa, np.array([0, 1]))  # a person's or a store's labels: their mistakes are not known
+    assert all(math.isnan(v) for v in rime.discriminated_mistakes(np.arange(4), np.arange(0), prefs).values())
 
 
 def test_rime_warms_the_learning_rate_up_from_0_and_stops_after_least_reward_update_epochs(monkeypatch):
