@@ -465,7 +465,10 @@ def test_rime_counts_its_wrong_labels_only_while_every_label_was_witnessed():
     sa = np.zeros((2, 8, OBS + ACT), np.float32)
     prefs.add(sa, sa, np.array([0, 1]), np.array([True, False]))
     prefs.add(sa, sa, np.array([0, 1]))  # a person's or a store's labels: their mistakes are not known
-    assert all(math.isnan(v) for v in rime.discriminated_mistakes(np.arange(4), np.arange(0), prefs).values())
+    resumed = rime.RimePreferences(4, 8, OBS + ACT, CPU)
+    resumed.load_state_dict(prefs.state_dict())  # not witnessed stays so across a resume (the default is witnessed)
+    for buffer in (prefs, resumed):
+        assert all(math.isnan(v) for v in rime.discriminated_mistakes(np.arange(4), np.arange(0), buffer).values())
 
 
 def test_rime_warms_the_learning_rate_up_from_0_and_stops_after_least_reward_update_epochs(monkeypatch):
