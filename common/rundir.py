@@ -125,10 +125,11 @@ def lock_run_dir(path: Path):
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         lock.seek(0)
-        holder = lock.read().strip() or "unknown"
+        pid = lock.read().strip()  # empty in the moment between the holder's flock and its write of its pid
         lock.close()
+        holder = f"pid {pid}" if pid else "which has just taken the lock and not yet written its pid"
         raise ValueError(
-            f"run directory {path} is in use by another process (pid {holder}): two runs in one directory would "
+            f"run directory {path} is in use by another process ({holder}): two runs in one directory would "
             "corrupt it; wait for it, stop it, or pass --tag"
         ) from None
     except OSError:  # a filesystem without flock (some cluster mounts): run unlocked, as before

@@ -258,6 +258,22 @@ def test_a_run_directory_that_changed_between_the_plan_and_the_lock_fails_in_one
     run.lock.close()
 
 
+def test_a_lock_taken_before_its_pid_is_written_is_refused_saying_so(tmp_path):
+    """The holder flocks, then writes its pid: a second process in between finds the lock file empty."""
+    import fcntl
+
+    from common.rundir import lock_run_dir
+
+    with open(tmp_path / ".seed1.lock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ValueError, match=r"in use by another process \(which has just taken the lock and not"):
+            lock_run_dir(tmp_path / "seed1")
+        held.write("4242\n")
+        held.flush()
+        with pytest.raises(ValueError, match=r"in use by another process \(pid 4242\)"):
+            lock_run_dir(tmp_path / "seed1")
+
+
 def test_a_filesystem_without_flock_runs_unlocked(tmp_path, monkeypatch):
     """Some cluster mounts refuse flock (ENOLCK): the run goes on unlocked rather than failing to start."""
     import errno
