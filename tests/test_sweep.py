@@ -164,14 +164,17 @@ def test_slurm_array_runs_every_cell_and_a_preempted_task_resumes_where_it_stopp
     until((first / "checkpoint.pt").exists, 480, "task 0 never checkpointed", every=0.5)  # running: pre-empt it
     # what Slurm does at --signal=B:USR1@T: the signal goes to the batch shell, which passes it to its runs
     subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_0"], env=slurm, check=True)
-    requeued = False
-    while squeue(slurm, job):
-        assert time.time() < deadline, f"the array did not finish: {squeue(slurm, job)}"
-        state = squeue(slurm, job, "%i %r").get(f"{job}_0")
-        if state == "BeginTime":  # Slurm holds a requeued job about two minutes; release it now
-            requeued = True
+    requeued = []
+
+    def finished():
+        if not squeue(slurm, job):
+            return True
+        if squeue(slurm, job, "%i %r").get(f"{job}_0") == "BeginTime":  # Slurm holds a requeued job about two
+            requeued.append(True)  # minutes; release it now
             subprocess.run(["scontrol", "update", f"JobId={job}_0", "StartTime=now"], env=slurm, check=True)
-        time.sleep(1)
+        return False
+
+    until(finished, max(1.0, deadline - time.time()), lambda: f"the array never ended: {squeue(slurm, job)}", every=1)
     log0 = (out / "logs" / f"slurm_{job}_0.out").read_text()
     assert requeued and "stopped by SIGUSR1" in log0 and "restart 1" in log0 and "resuming" in log0, log0[-3000:]
     assert_same_run(first, small_runs[0])  # pre-empted through Slurm and resumed: nothing lost, nothing changed
